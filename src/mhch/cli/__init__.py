@@ -1,0 +1,1 @@
+"""The ``mhch`` command line: one module per command group, assembled in ``main``."""

@@ -1,0 +1,94 @@
+"""What every MHCH model returns, and the loss pieces shared by models and CEM."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from mhch.data.batching import IGNORE, Batch
+
+LOG_EPS = 1e-9  # the originals' log(p + 1e-9)
+MASK_FILL = -(2.0**32 - 1)  # the originals' finite "minus infinity": fully masked rows stay uniform
+
+
+@dataclass
+class ModelOutput:
+    """Outputs on the batch's [B, T] grid (T = batch.max_dialogue_length).
+
+    handoff_probs: [B, T, 2] probabilities (normal, transferable); rows outside the mask are
+        arbitrary and must be ignored.
+    sentiment_probs: [B, T, 3] local sentiment from a user network (negative, neutral,
+        positive), or None for models without one (DAMI, baselines).
+    satisfaction_probs: [B, 3] dialogue satisfaction, or None.
+    pooling_weights: [B, T] satisfaction pooling weights over utterances, or None.
+    extras: anything else a model wants to expose (attention maps, user state, ...).
+    """
+
+    handoff_probs: torch.Tensor
+    sentiment_probs: torch.Tensor | None = None
+    satisfaction_probs: torch.Tensor | None = None
+    pooling_weights: torch.Tensor | None = None
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def transfer_probability(self) -> torch.Tensor:
+        return self.handoff_probs[..., 1]
+
+
+@dataclass
+class LossTerms:
+    total: torch.Tensor
+    parts: dict[str, float] = field(default_factory=dict)
+
+
+def dialogue_mean(per_utterance: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked mean over each dialogue's utterances, then mean over dialogues (the
+    reduction of both original trainers). Dialogues with no scored utterance are skipped."""
+    m = mask.to(per_utterance.dtype)
+    counts = m.sum(dim=1)
+    per_dialogue = (per_utterance * m).sum(dim=1) / counts.clamp(min=1)
+    has_any = counts > 0
+    if not bool(has_any.any()):
+        return per_utterance.sum() * 0.0
+    return per_dialogue[has_any].mean()
+
+
+def handoff_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """-log(p[gold] + 1e-9) averaged per dialogue then over the batch (DAMI and RSSN)."""
+    scored = batch.mask & (batch.labels != IGNORE)
+    gold = batch.labels.clamp(min=0)
+    p_gold = probs.gather(-1, gold.unsqueeze(-1)).squeeze(-1)
+    return dialogue_mean(-torch.log(p_gold + LOG_EPS), scored)
+
+
+def satisfaction_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """-log(z[gold] + 1e-9) over dialogues that carry a satisfaction label."""
+    has = batch.satisfaction != IGNORE
+    if not bool(has.any()):
+        return probs.sum() * 0.0
+    gold = batch.satisfaction[has]
+    return -torch.log(probs[has].gather(-1, gold.unsqueeze(-1)).squeeze(-1) + LOG_EPS).mean()
+
+
+def masked_softmax(scores: torch.Tensor, keep: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax with excluded entries set to the originals' finite fill, so a row with
+    nothing kept comes out uniform instead of NaN."""
+    return torch.softmax(scores.masked_fill(~keep, MASK_FILL), dim=dim)
+
+
+class MHCHModel(torch.nn.Module):
+    """Base class: ``forward(batch) -> ModelOutput`` and ``loss(output, batch) -> LossTerms``.
+
+    ``is_causal`` is True when the handoff output (and any user state) at utterance t
+    depends only on utterances 1..t; only such models may be served live.
+    """
+
+    is_causal: bool = False
+
+    def forward(self, batch: Batch) -> ModelOutput:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
+        h = handoff_nll(output.handoff_probs, batch)
+        return LossTerms(total=h, parts={"handoff": float(h.detach())})
