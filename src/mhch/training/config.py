@@ -1,0 +1,48 @@
+"""What one training run is: model, data, split, seed and the optimiser settings.
+
+A run directory stores the resolved config; resuming compares against it, so every field
+that changes the result belongs here and nothing else does.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from mhch.models.registry import TrainingDefaults, get_spec
+
+
+class RunConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    model: str  # registry name: dami, rssn, logreg, cem-rssn-u, ...
+    model_params: dict[str, Any] = Field(default_factory=dict)  # validated by the model's own config class
+    data: str  # registry dataset name, or a path to a .json/.jsonl dialogue file
+    data_dir: str | None = None  # where registry datasets live (else $MHCH_DATA_DIR)
+    fold: int = 0  # public-subset fold (ignored with an original split)
+    n_folds: int = 5
+    seed: int = 0
+    epochs: int | None = None  # None = the model's documented default (TrainingDefaults)
+    batch_size: int | None = None
+    lr: float | None = None
+    weight_decay: float | None = None
+    max_steps_per_epoch: int | None = None  # tiny runs (tests, quick profile)
+    threshold: float = 0.5
+    dami_shuffle_bug: bool = False  # dami.md D13: reproduce the original's TF/sentiment mis-pairing
+    text: dict[str, Any] = Field(default_factory=dict)  # raw-text options (tokeniser, vocab limits, ...)
+    device: str = "cpu"
+
+    def training_defaults(self) -> TrainingDefaults:
+        return get_spec(self.model).training
+
+    def resolved(self) -> RunConfig:
+        """A copy with every ``None`` optimiser field filled from the model's TrainingDefaults."""
+        defaults = self.training_defaults()
+        filled = {
+            "epochs": defaults.epochs if self.epochs is None else self.epochs,
+            "batch_size": defaults.batch_size if self.batch_size is None else self.batch_size,
+            "lr": defaults.lr if self.lr is None else self.lr,
+            "weight_decay": defaults.weight_decay if self.weight_decay is None else self.weight_decay,
+        }
+        return self.model_copy(update=filled)

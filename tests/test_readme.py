@@ -1,0 +1,19 @@
+"""The README's setup and test commands are the ones CI runs."""
+
+import re
+
+from conftest import REPO
+
+
+def _ci_command(name: str) -> str:
+    text = (REPO / ".ci" / "run").read_text()
+    match = re.search(rf"^{name}='(.+)'$", text, re.MULTILINE)
+    assert match, f"{name} not found in .ci/run"
+    return match.group(1)
+
+
+def test_readme_shows_the_commands_ci_runs() -> None:
+    readme = (REPO / "README.md").read_text()
+    for name in ("SETUP", "TEST"):
+        command = _ci_command(name)
+        assert f"\n{command}\n" in readme, f"README lacks the CI {name.lower()} command {command!r}"
