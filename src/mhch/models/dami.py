@@ -1,0 +1,453 @@
+"""DAMI (Liu et al., AAAI-21): difficulty-assisted matching inference for handoff prediction.
+
+Layer by layer as in /work/shared/design/dami.md §2 (WeijiaLau/MHCH-DAMI @ 0bc253c):
+word input [embedding ; positional encoding ; POS one-hot] -> BiLSTM -> role-specific,
+term-frequency-weighted word attention -> utterance vector z_t = [attended ; final state ;
+sentiment] -> matching features against earlier utterances -> unidirectional dialogue LSTM ->
+bilinear context attention -> 2-way softmax.
+
+Decision points of §6 as resolved here:
+  D1  ``mode="causal"`` (default) sends future context-attention slots to the finite fill;
+      ``mode="faithful"`` gives them logit 0 like the original, which leaks the future.
+  D2  tokens and utterances beyond 50 / 30 must be cut by the caller (``DAMI_TRUNCATION``);
+      wider batches are rejected.
+  D3  empty utterances give zero BiLSTM outputs and state (``PackedBiLSTM`` handles them).
+  D4  masked softmaxes use the original finite fill, so the branch that does not match the
+      role stays uniform over all 50 token slots and adds (sum of outputs) / 50;
+      ``single_branch_attention=True`` keeps only the role's branch.
+  D5  ReLU on the agent branch only, u = ones, W_d ~ N(0, 1), PE zeroed where the dropped-out
+      embedding is exactly 0, no dropout on the term frequency.
+  D6  pos_dim = 52.
+  D7  loss: -log(p + 1e-9), mean per dialogue then over the batch (``handoff_nll``); L2 is the
+      trainer's coupled Adam weight decay; ``padding_idx=0`` keeps the pad row at zero.
+
+Batches without DAMI's features (formats other than the DAMI pickles) get zeros: tau = 0 (every
+word fully "difficult"), POS one-hot at class 0 (what the original feeds for padding) and
+sentiment 0. ``use_term_frequency`` / ``use_pos`` / ``use_sentiment = False`` ignore a feature
+the same way, so the layer sizes never change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import Field
+from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
+
+from mhch.data.batching import DAMI_TRUNCATION, Batch
+from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
+from mhch.models.encoders import PackedBiLSTM, init_lstm_tf_style
+from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
+
+SENTIMENT_DIM = 1  # one scalar per utterance
+
+
+class DamiConfig(ModelConfig):
+    embedding_dim: int = Field(200, gt=0)
+    rnn_dim: int = Field(128, gt=0)
+    dense_dim: int = Field(128, gt=0)
+    dropout: float = Field(0.25, ge=0.0, lt=1.0)  # the original's keep_prob 0.75
+    slots: int = Field(30, gt=0)  # dia_max_len: fixed width of the matching features
+    token_slots: int = Field(50, gt=0)  # sent_max_len: the inactive branch's uniform width
+    pos_dim: int = Field(52, gt=0)
+    mode: Literal["faithful", "causal"] = "causal"
+    single_branch_attention: bool = False
+    use_term_frequency: bool = True
+    use_pos: bool = True
+    use_sentiment: bool = True
+
+
+@dataclass(frozen=True)
+class DamiStreamState:
+    """What later utterances of one live conversation need from the earlier ones.
+
+    utterance_vectors: [t, Z] the z_j (matching features M_t are dot products with them).
+    dialogue_states: [t, H] the dialogue-LSTM outputs h_j (context-attention keys and values).
+    lstm_state: the dialogue LSTM's (h, c), each [1, 1, H], or None before the first utterance.
+    """
+
+    utterance_vectors: torch.Tensor
+    dialogue_states: torch.Tensor
+    lstm_state: tuple[torch.Tensor, torch.Tensor] | None
+
+    @property
+    def position(self) -> int:
+        return int(self.utterance_vectors.shape[0])
+
+
+def sinusoidal_positions(width: int, dim: int) -> torch.Tensor:
+    """Kyubyong's ``positional_encoding`` table [width, dim]: angle p / 10000^((k - k mod 2) / dim),
+    sine on even k, cosine on odd k (computed in float64 like the NumPy original)."""
+    pos = np.arange(width, dtype=np.float64)[:, None]
+    k = np.arange(dim)
+    angles = pos / np.power(10000.0, (k - k % 2) / dim)[None, :]
+    table = np.where(k % 2 == 0, np.sin(angles), np.cos(angles))
+    return torch.from_numpy(table).float()
+
+
+@dataclass
+class _UtteranceInputs:
+    """Per-utterance tensors in one layout: flat (N real utterances) or slotted (B * slots)."""
+
+    token_ids: torch.Tensor  # [R, L]
+    lengths: torch.Tensor  # [R]
+    term_frequency: torch.Tensor  # [R, L]
+    pos_ids: torch.Tensor  # [R, L]
+    is_customer: torch.Tensor  # [R] bool
+    sentiment: torch.Tensor  # [R]
+
+
+class DAMI(MHCHModel):
+    """DAMI on a :class:`Batch`. ``packed=False`` runs the original's padded computation (every
+    dialogue padded to ``slots`` utterances of ``token_slots`` tokens); it exists for the
+    benchmark and gives the same outputs as the default in eval mode."""
+
+    def __init__(
+        self,
+        config: DamiConfig,
+        vocab_size: int,
+        embeddings: np.ndarray | None = None,
+        packed: bool = True,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.packed = packed
+        self.is_causal = config.mode == "causal"
+        e, h, d, p = config.embedding_dim, config.rnn_dim, config.dense_dim, config.dropout
+        word_dim = 2 * e + config.pos_dim
+        self.utterance_dim = 2 * h + 2 * h + SENTIMENT_DIM
+
+        self.embedding = nn.Embedding(vocab_size, e, padding_idx=0)
+        self._init_embedding(embeddings)
+        self.register_buffer("positions", sinusoidal_positions(config.token_slots, e), persistent=False)
+        self.embedding_dropout = nn.Dropout(p)
+        self.utterance_encoder = PackedBiLSTM(word_dim, h, input_dropout=p, output_dropout=p)
+
+        # Difficulty-assisted word attention: one branch per role, u initialised to ones.
+        self.agent_attention = nn.Linear(word_dim, 2 * h)
+        self.customer_attention = nn.Linear(word_dim, 2 * h)
+        self.agent_query = nn.Parameter(torch.ones(2 * h))
+        self.customer_query = nn.Parameter(torch.ones(2 * h))
+        for layer in (self.agent_attention, self.customer_attention):
+            nn.init.normal_(layer.weight, std=0.1)
+            nn.init.zeros_(layer.bias)
+        self.utterance_dropout = nn.Dropout(p)
+
+        self.matching = nn.Linear(self.utterance_dim + config.slots, d)
+        self.matching_dropout = nn.Dropout(p)
+        self.dialogue_rnn = nn.LSTM(d, h, batch_first=True)
+        init_lstm_tf_style(self.dialogue_rnn)
+        self.dialogue_dropout = nn.Dropout(p)
+        self.context_weight = nn.Parameter(torch.randn(h, h))  # W_d ~ N(0, 1), no bias
+        self.combine = nn.Linear(2 * h, d)
+        self.combine_dropout = nn.Dropout(p)
+        self.output_layer = nn.Linear(d, 2)
+        for layer in (self.matching, self.combine, self.output_layer):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def _init_embedding(self, embeddings: np.ndarray | None) -> None:
+        weight = self.embedding.weight
+        rows, dim = weight.shape
+        with torch.no_grad():
+            nn.init.normal_(weight, std=0.1)
+            if embeddings is not None:
+                table = np.asarray(embeddings)
+                if table.ndim != 2 or table.shape[1] != dim:
+                    raise ValueError(
+                        f"pretrained embeddings have shape {table.shape}, expected [V, {dim}] "
+                        f"(embedding_dim={dim})"
+                    )
+                if table.shape[0] > rows:
+                    raise ValueError(
+                        f"pretrained embeddings have {table.shape[0]} rows but vocab_size is {rows}"
+                    )
+                weight[: table.shape[0]] = torch.from_numpy(table.astype(np.float32))
+            weight[0].zero_()
+
+    # ------------------------------------------------------------------ offline forward
+
+    def forward(self, batch: Batch) -> ModelOutput:
+        self._check_batch(batch)
+        slots = self.config.slots
+        bsz, tmax = batch.mask.shape
+        if self.packed:
+            flat = self._encode(self._flat_inputs(batch), packed=True)
+            z = flat.new_zeros(bsz, slots, flat.shape[-1])
+            z[:, :tmax][batch.mask] = flat
+        else:
+            z = self._encode(self._slotted_inputs(batch), packed=False).view(bsz, slots, -1)
+        probs, attention = self._dialogue_forward(z, batch.dialogue_lengths)
+        return ModelOutput(
+            handoff_probs=probs[:, :tmax],
+            extras={"context_attention": attention[:, :tmax]},
+        )
+
+    def utterance_vectors(self, batch: Batch) -> torch.Tensor:
+        """z_t for every real utterance of the batch, flat [N, 4H + 1], after dropout (always
+        computed the packed way; streaming uses it too)."""
+        self._check_batch(batch)
+        return self._encode(self._flat_inputs(batch), packed=True)
+
+    def _check_batch(self, batch: Batch) -> None:
+        cfg = self.config
+        if batch.max_dialogue_length > cfg.slots or batch.token_ids.shape[1] > cfg.token_slots:
+            raise ValueError(
+                f"batch has {batch.max_dialogue_length} utterances x {batch.token_ids.shape[1]} tokens but "
+                f"DAMI has {cfg.slots} x {cfg.token_slots} slots; collate with the model's truncation "
+                f"(mhch.data.batching.DAMI_TRUNCATION or Truncation({cfg.slots}, {cfg.token_slots}))"
+            )
+        vocab = self.embedding.num_embeddings
+        self._check_range(batch, batch.token_ids, vocab, "token id", "vocab_size")
+        if batch.pos_ids is not None and cfg.use_pos:
+            self._check_range(batch, batch.pos_ids, cfg.pos_dim, "POS id", "pos_dim")
+
+    @staticmethod
+    def _check_range(batch: Batch, ids: torch.Tensor, limit: int, what: str, name: str) -> None:
+        bad = (ids < 0) | (ids >= limit)
+        if not bool(bad.any()):
+            return
+        row = int(bad.any(dim=1).nonzero()[0])
+        b, t = (int(i) for i in batch.mask.nonzero()[row])
+        value = int(ids[row][bad[row]][0])
+        raise ValueError(
+            f"dialogue {batch.dialogue_ids[b]!r}, utterance {t}: {what} {value} outside [0, {limit}) "
+            f"({name} of the model)"
+        )
+
+    def _flat_inputs(self, batch: Batch) -> _UtteranceInputs:
+        cfg = self.config
+        ids = batch.token_ids
+        tf = batch.term_frequency if cfg.use_term_frequency else None
+        pos = batch.pos_ids if cfg.use_pos else None
+        score = batch.sentiment_score if cfg.use_sentiment else None
+        n = ids.shape[0]
+        return _UtteranceInputs(
+            token_ids=ids,
+            lengths=batch.token_lengths,
+            term_frequency=ids.new_zeros(ids.shape, dtype=torch.float32) if tf is None else tf.float(),
+            pos_ids=torch.zeros_like(ids) if pos is None else pos,
+            is_customer=batch.is_customer[batch.mask],
+            sentiment=ids.new_zeros(n, dtype=torch.float32) if score is None else score[batch.mask].float(),
+        )
+
+    def _slotted_inputs(self, batch: Batch) -> _UtteranceInputs:
+        """The original's layout: B * slots rows of token_slots tokens; empty slots have length 0."""
+        flat = self._flat_inputs(batch)
+        bsz, tmax = batch.mask.shape
+        slots, width = self.config.slots, self.config.token_slots
+        device = batch.mask.device
+        rows = (torch.arange(bsz, device=device)[:, None] * slots + torch.arange(tmax, device=device))[
+            batch.mask
+        ]
+        n_rows, lmax = bsz * slots, flat.token_ids.shape[1]
+
+        def widen(x: torch.Tensor) -> torch.Tensor:
+            out = x.new_zeros((n_rows, width) if x.dim() == 2 else (n_rows,))
+            if x.dim() == 2:
+                out[rows, :lmax] = x
+            else:
+                out[rows] = x
+            return out
+
+        return _UtteranceInputs(
+            token_ids=widen(flat.token_ids),
+            lengths=widen(flat.lengths),
+            term_frequency=widen(flat.term_frequency),
+            pos_ids=widen(flat.pos_ids),
+            is_customer=widen(flat.is_customer),
+            sentiment=widen(flat.sentiment),
+        )
+
+    def _encode(self, inputs: _UtteranceInputs, packed: bool) -> torch.Tensor:
+        """Word input -> BiLSTM -> word attention -> z = [v ; s ; sentiment], [R, 4H + 1].
+        ``packed=False`` expects the slotted layout (rows token_slots wide)."""
+        width = inputs.token_ids.shape[1]
+        words = self._word_inputs(inputs.token_ids, inputs.pos_ids)
+        outputs, final = self.utterance_encoder(words, inputs.lengths, packed=packed)
+        valid = torch.arange(width, device=words.device)[None, :] < inputs.lengths[:, None]
+        if packed:
+            attended = self._attend_real_tokens(words, outputs, valid, inputs)
+        else:
+            attended = self._attend_all_slots(words, outputs, valid, inputs)
+        z = torch.cat([attended, final, inputs.sentiment[:, None].to(final.dtype)], dim=-1)
+        return self.utterance_dropout(z)
+
+    def _word_inputs(self, token_ids: torch.Tensor, pos_ids: torch.Tensor) -> torch.Tensor:
+        """x_i = [e_i ; PE_i ; POS one-hot_i], [R, L, 2E + pos_dim]."""
+        emb = self.embedding_dropout(self.embedding(token_ids))
+        # PE is zeroed wherever the (dropped-out) embedding element is exactly 0, as in the original.
+        pe = self.positions[: token_ids.shape[1]] * (emb != 0).to(emb.dtype)
+        pos = F.one_hot(pos_ids, self.config.pos_dim).to(emb.dtype)
+        return torch.cat([emb, pe, pos], dim=-1)
+
+    def _branch_scores(self, words: torch.Tensor, difficulty: torch.Tensor, customer: bool) -> torch.Tensor:
+        if customer:
+            keys = torch.tanh(self.customer_attention(words)) * difficulty[..., None]
+            return keys @ self.customer_query
+        keys = torch.tanh(self.agent_attention(words)) * difficulty[..., None]
+        return torch.relu(keys @ self.agent_query)
+
+    def _attend_real_tokens(
+        self, words: torch.Tensor, outputs: torch.Tensor, valid: torch.Tensor, inputs: _UtteranceInputs
+    ) -> torch.Tensor:
+        """Word attention computed only on real tokens, each with its role's branch.
+
+        Masked logits (padding) are the finite fill, so their softmax weight is exactly 0; the
+        other role's branch, masked everywhere, is uniform 1 / token_slots over all slots, and
+        only real tokens have nonzero outputs, so it adds sum(o) / token_slots analytically.
+        """
+        token_words, difficulty = words[valid], 1.0 - inputs.term_frequency[valid]
+        token_customer = inputs.is_customer[:, None].expand_as(valid)[valid]
+        scores = token_words.new_empty(token_words.shape[0])
+        for customer in (True, False):
+            pick = token_customer if customer else ~token_customer
+            scores[pick] = self._branch_scores(token_words[pick], difficulty[pick], customer)
+        logits = torch.full(valid.shape, MASK_FILL, dtype=words.dtype, device=words.device)
+        logits[valid] = scores
+        weights = torch.softmax(logits, dim=-1)
+        attended = torch.bmm(weights[:, None, :], outputs).squeeze(1)
+        if not self.config.single_branch_attention:
+            attended = attended + outputs.sum(dim=1) / self.config.token_slots
+        return attended
+
+    def _attend_all_slots(
+        self, words: torch.Tensor, outputs: torch.Tensor, valid: torch.Tensor, inputs: _UtteranceInputs
+    ) -> torch.Tensor:
+        """The original: both branches on every token slot, each masked and softmaxed, summed."""
+        difficulty = 1.0 - inputs.term_frequency
+        customer = inputs.is_customer[:, None]
+        agent_logits = self._branch_scores(words, difficulty, customer=False)
+        customer_logits = self._branch_scores(words, difficulty, customer=True)
+        agent_weights = torch.softmax(agent_logits.masked_fill(~valid | customer, MASK_FILL), dim=-1)
+        customer_weights = torch.softmax(customer_logits.masked_fill(~valid | ~customer, MASK_FILL), dim=-1)
+        if self.config.single_branch_attention:
+            weights = torch.where(customer, customer_weights, agent_weights)
+        else:
+            weights = agent_weights + customer_weights
+        return (weights[..., None] * outputs).sum(dim=1)
+
+    def _matching_features(self, z: torch.Tensor) -> torch.Tensor:
+        """g_t = ReLU(W_g [z_t ; M_t]) with M_t[j] = z_t . z_j for j < t only, [B, slots, D]."""
+        slots = z.shape[1]
+        similarity = torch.bmm(z, z.transpose(1, 2))
+        earlier = torch.ones(slots, slots, dtype=torch.bool, device=z.device).tril(diagonal=-1)
+        similarity = similarity.masked_fill(~earlier, 0.0)
+        return self.matching_dropout(torch.relu(self.matching(torch.cat([z, similarity], dim=-1))))
+
+    def _dialogue_forward(
+        self, z: torch.Tensor, dialogue_lengths: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        slots = z.shape[1]
+        g = self._matching_features(z)
+        lengths = dialogue_lengths.to(z.device)
+        if self.packed:
+            seq = pack_padded_sequence(g, lengths.cpu(), batch_first=True, enforce_sorted=False)
+            states, _ = pad_packed_sequence(self.dialogue_rnn(seq)[0], batch_first=True, total_length=slots)
+        else:
+            states, _ = self.dialogue_rnn(g)
+        in_dialogue = torch.arange(slots, device=z.device)[None, :] < lengths[:, None]
+        states = self.dialogue_dropout(states * in_dialogue[..., None].to(states.dtype))
+
+        logits = states @ self.context_weight @ states.transpose(1, 2)  # e[t, j] = h_t W_d h_j
+        logits = logits.masked_fill(~in_dialogue[:, :, None], MASK_FILL)  # query rows past the end
+        future = torch.ones(slots, slots, dtype=torch.bool, device=z.device).triu(diagonal=1)
+        # The original zeroes j > t instead of masking it: future states still get weight (D1).
+        logits = logits.masked_fill(future, 0.0 if self.config.mode == "faithful" else MASK_FILL)
+        attention = torch.softmax(logits, dim=-1)
+        context = torch.bmm(attention, states)
+        return self._output(context, states), attention
+
+    def _output(self, context: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        q = self.combine_dropout(torch.relu(self.combine(torch.cat([context, states], dim=-1))))
+        return torch.softmax(self.output_layer(q), dim=-1)
+
+    # ------------------------------------------------------------------ live streaming
+
+    def init_stream(self) -> DamiStreamState:
+        self._require_causal()
+        device = self.context_weight.device
+        return DamiStreamState(
+            utterance_vectors=torch.zeros(0, self.utterance_dim, device=device),
+            dialogue_states=torch.zeros(0, self.config.rnn_dim, device=device),
+            lstm_state=None,
+        )
+
+    def stream_step(self, state: DamiStreamState, utterance: Batch) -> tuple[ModelOutput, DamiStreamState]:
+        """Score one new utterance given the cached earlier ones; nothing earlier is re-encoded.
+
+        ``utterance`` is ``collate([Dialogue(id, [u])], DAMI_TRUNCATION)``. Equals the offline
+        forward at this position (causal mode only).
+        """
+        self._require_causal()
+        if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
+            raise ValueError(
+                f"stream_step takes one utterance (B=1, T=1), got B={utterance.batch_size}, "
+                f"T={utterance.max_dialogue_length}"
+            )
+        t, slots = state.position, self.config.slots
+        if t >= slots:
+            raise ValueError(
+                f"conversation {utterance.dialogue_ids[0]!r} reached DAMI's {slots} utterance slots; "
+                f"the model cannot score utterance {t + 1} (start a new stream)"
+            )
+        z = self.utterance_vectors(utterance)  # [1, Z]
+        similarity = z.new_zeros(1, slots)
+        similarity[:, :t] = z @ state.utterance_vectors.T
+        g = self.matching_dropout(torch.relu(self.matching(torch.cat([z, similarity], dim=-1))))
+        out, lstm_state = self.dialogue_rnn(g[:, None, :], state.lstm_state)
+        h = self.dialogue_dropout(out[:, 0])  # [1, H]
+        keys = torch.cat([state.dialogue_states, h], dim=0)  # h_0 .. h_t
+        weights = torch.softmax(h @ self.context_weight @ keys.T, dim=-1)  # [1, t + 1]
+        probs = self._output(weights @ keys, h)
+        attention = weights.new_zeros(1, 1, slots)
+        attention[0, 0, : t + 1] = weights[0]
+        output = ModelOutput(handoff_probs=probs[:, None, :], extras={"context_attention": attention})
+        new_state = DamiStreamState(
+            utterance_vectors=torch.cat([state.utterance_vectors, z], dim=0),
+            dialogue_states=keys,
+            lstm_state=lstm_state,
+        )
+        return output, new_state
+
+    def _require_causal(self) -> None:
+        if not self.is_causal:
+            raise NotImplementedError(
+                "DAMI's context attention sees later utterances: faithful mode is not causal; "
+                "train with mode=causal to serve live"
+            )
+
+
+def build(config: ModelConfig, data: DataInfo) -> DAMI:
+    if not isinstance(config, DamiConfig):
+        raise TypeError(f"DAMI needs a DamiConfig, got {type(config).__name__}")
+    if data.has_pos and data.pos_vocab_size > config.pos_dim:
+        raise ValueError(f"data has {data.pos_vocab_size} POS tags but DAMI's pos_dim is {config.pos_dim}")
+    return DAMI(config, vocab_size=data.vocab_size, embeddings=data.embeddings)
+
+
+TRAINING = TrainingDefaults(
+    lr=7.5e-3,
+    weight_decay=1e-4,
+    epochs=30,
+    batch_size=128,
+    selection_metric="f1",
+    truncation=(DAMI_TRUNCATION.max_utterances, DAMI_TRUNCATION.max_tokens),
+)
+
+register(
+    ModelSpec(
+        name="dami",
+        description="DAMI (Liu et al., AAAI-21): difficulty-assisted matching inference; causal by default",
+        config_cls=DamiConfig,
+        build=build,
+        training=TRAINING,
+    )
+)
+
+__all__ = ["DAMI", "DamiConfig", "DamiStreamState", "build", "sinusoidal_positions", "TRAINING"]
