@@ -1,0 +1,586 @@
+"""RSSN (Liu et al., EMNLP 2021): a role-selected sharing network that labels handoff per
+utterance and pools customer sentiment into a dialogue satisfaction (design/rssn.md §3-§4).
+
+Layer by layer (S = 50 fixed dialogue slots, W = 64 token slots):
+  tokens -> embedding + dropout -> BiLSTM (one input-dropout mask per direction) -> word
+  attention over all W token slots -> u = dropout([a; s]) (512-d; the CEM variant puts
+  tanh(Dense_128([a; s])) in front, 640-d) -> universal context Z = [U; strictly-lower U Uᵀ]
+  -> M (MHCH) and P (SSA) projections -> SSA->MHCH attention -> MHCH LSTM -> handoff y_t;
+  MHCH->SSA attention -> q -> one causal transformer block -> local sentiment ℓ_t ->
+  role-selected pooling z = Σ_t ω_t ℓ_t (dialogue satisfaction).
+
+``mode="faithful"`` reproduces the original, whose SSA->MHCH and MHCH->SSA attentions let
+utterance t see later utterances and the padding (D10). ``mode="causal"`` restricts both to
+keys j <= t (SSA->MHCH: valid customer keys only, agent rows get c_t = 0), so every
+per-utterance output depends only on utterances 1..t and the model can be streamed.
+
+PyTorch LSTMs carry two bias vectors where TF has one. Here ``bias_ih`` is TF's trainable
+bias (zero-initialised) and ``bias_hh`` holds TF's constant +1 forget-gate offset, frozen, so
+Adam's coupled L2 never decays the offset (D15) and the trainable parameter count equals
+TF's; the total count is larger by one frozen 4H vector per LSTM direction (3 × 512).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import Field, model_validator
+from torch import nn
+
+from mhch.data.batching import IGNORE, Batch, Truncation
+from mhch.models.base import (
+    LOG_EPS,
+    LossTerms,
+    MHCHModel,
+    ModelOutput,
+    dialogue_mean,
+    handoff_nll,
+    masked_softmax,
+    satisfaction_nll,
+)
+from mhch.models.encoders import PackedBiLSTM
+from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
+
+FORGET_BIAS = 1.0  # TF LSTMCell / BasicLSTMCell default
+LAYER_NORM_EPS = 1e-8  # the original's hand-written LayerNorm (biased variance)
+WORD_ATTENTION_STD = 0.1  # attention.py: W_w, b_w, u_w ~ N(0, 0.1²)
+POOLING_STD = 1.0  # RSSN.py: W_p, b_p, u_p ~ N(0, 1) (D20)
+EMBEDDING_STD = 0.1  # random embedding rows when no pretrained vectors are given
+
+
+class RSSNConfig(ModelConfig):
+    """RSSN hyperparameters; the defaults are the original's (config.rssn.json)."""
+
+    embedding_dim: int = Field(200, gt=0)
+    rnn_dim: int = Field(128, gt=0)
+    dense_dim: int = Field(256, gt=0)
+    attention_size: int = Field(64, gt=0)
+    heads: int = Field(4, gt=0)
+    ff_dim: int = Field(512, gt=0)
+    dropout: float = Field(0.35, ge=0.0, lt=1.0)
+    slots: int = Field(50, gt=0)  # dialogue slots; also the width of the similarity features
+    token_slots: int = Field(64, gt=0)  # token positions the word-attention softmax runs over
+    eta_s: float = Field(0.3, ge=0.0)  # satisfaction loss weight
+    sentiment_loss_weight: float = Field(0.0, ge=0.0)  # D12 option; the original has none
+    word_attention_mask: bool = False  # D9 option: softmax over real tokens only
+    utterance_vector: Literal["rssn", "cem"] = "rssn"  # "cem": CEM.py's 640-d vector (cem.md §3.1)
+    mode: Literal["faithful", "causal"] = "faithful"
+
+    @model_validator(mode="after")
+    def _heads_divide_dense(self) -> RSSNConfig:
+        if self.dense_dim % self.heads:
+            raise ValueError(f"dense_dim ({self.dense_dim}) must be divisible by heads ({self.heads})")
+        return self
+
+
+def _init_lstm_like_tf(lstm: nn.LSTM, forget_bias: float = FORGET_BIAS) -> None:
+    """TF's LSTM init: Glorot-uniform over the joint kernel [(input + hidden), 4·hidden],
+    zero trainable bias, and the forget offset as a frozen constant in ``bias_hh`` (D15)."""
+    hidden = lstm.hidden_size
+    bound = math.sqrt(6.0 / (lstm.input_size + hidden + 4 * hidden))
+    with torch.no_grad():
+        for name, param in lstm.named_parameters():
+            if name.startswith("weight"):
+                param.uniform_(-bound, bound)
+            elif name.startswith("bias_ih"):
+                param.zero_()
+            elif name.startswith("bias_hh"):
+                param.zero_()
+                param[hidden : 2 * hidden].fill_(forget_bias)  # PyTorch gate order i, f, g, o
+                param.requires_grad_(False)
+
+
+def _dense(in_features: int, out_features: int) -> nn.Linear:
+    """Keras/TF default dense layer: Glorot-uniform kernel, zero bias."""
+    layer = nn.Linear(in_features, out_features)
+    nn.init.xavier_uniform_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _layer_norm(size: int) -> nn.LayerNorm:
+    return nn.LayerNorm(size, eps=LAYER_NORM_EPS)
+
+
+class WordAttention(nn.Module):
+    """e_k = u·tanh(O_k W + b), α = softmax(e), a = Σ_k α_k O_k (attention.py).
+
+    The original's softmax runs over all ``token_slots`` positions with no mask (D9). A
+    padding position has encoder output 0, hence the constant logit c = u·tanh(b); on packed
+    inputs its ``token_slots - n`` copies are added to the denominator analytically instead
+    of being computed (they add nothing to the weighted sum).
+    """
+
+    def __init__(self, input_size: int, attention_size: int, masked: bool) -> None:
+        super().__init__()
+        self.masked = masked
+        self.weight = nn.Parameter(torch.randn(input_size, attention_size) * WORD_ATTENTION_STD)
+        self.bias = nn.Parameter(torch.randn(attention_size) * WORD_ATTENTION_STD)
+        self.context = nn.Parameter(torch.randn(attention_size) * WORD_ATTENTION_STD)
+
+    def forward(
+        self, outputs: torch.Tensor, lengths: torch.Tensor, token_slots: int, padded: bool = False
+    ) -> torch.Tensor:
+        """``outputs`` [N, L, D], zero past each row's length -> attended vectors [N, D].
+
+        ``padded``: ``outputs`` is the original's full [N, token_slots, D] tensor and the
+        softmax runs over it as is; otherwise L may be shorter and padding is analytic."""
+        width = outputs.shape[1]
+        logits = torch.tanh(outputs @ self.weight + self.bias) @ self.context  # [N, L]
+        if padded and not self.masked:
+            weights = torch.softmax(logits, dim=-1)
+        else:
+            real = torch.arange(width, device=outputs.device)[None, :] < lengths[:, None]
+            top = logits.masked_fill(~real, -math.inf).amax(dim=-1)
+            if self.masked:
+                top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # empty rows
+                pad_mass = torch.zeros_like(top)
+            else:
+                pad_logit = torch.tanh(self.bias) @ self.context
+                top = torch.maximum(top, pad_logit)
+                pad_mass = (token_slots - lengths).to(logits.dtype) * torch.exp(pad_logit - top)
+            top = top.detach()  # any shift gives the same softmax; this one avoids overflow
+            expo = torch.where(real, torch.exp(logits - top[:, None]), torch.zeros_like(logits))
+            denominator = _sum_in_order(expo, dim=1) + pad_mass
+            weights = expo / denominator.masked_fill(denominator == 0, 1.0)[:, None]
+        return _sum_in_order(weights.unsqueeze(-1) * outputs, dim=1)
+
+
+def _sum_in_order(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sum along ``dim`` front to back (the last entry of a cumulative sum). A row's sum then
+    does not depend on how many zero entries pad it, unlike a vectorised ``sum``, so causal
+    outputs stay bit-identical when a later, longer utterance widens the token batch."""
+    return x.cumsum(dim=dim).select(dim, -1)
+
+
+class SentimentContextBlock(nn.Module):
+    """The original's single transformer block (Network.py multihead_attention + ff): Q/K/V
+    dense with bias, heads of d/h, logits / √(d/h), future keys masked, dropout on the
+    attention probabilities, heads concatenated with no output projection, post-LN
+    residuals, a ReLU feed-forward without dropout. No positional encoding."""
+
+    def __init__(self, size: int, heads: int, ff_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.head_dim = size // heads
+        self.query = _dense(size, size)
+        self.key = _dense(size, size)
+        self.value = _dense(size, size)
+        self.attention_dropout = nn.Dropout(dropout)
+        self.attention_norm = _layer_norm(size)
+        self.ff_inner = _dense(size, ff_dim)
+        self.ff_outer = _dense(ff_dim, size)
+        self.ff_norm = _layer_norm(size)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        """[B, S, d] -> [B, heads, S, d/h]; head i takes features i·d/h .. (i+1)·d/h, as TF's split."""
+        b, s, _ = x.shape
+        return x.view(b, s, self.heads, self.head_dim).transpose(1, 2)
+
+    def _attend(
+        self, queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, keep: torch.Tensor
+    ) -> torch.Tensor:
+        logits = queries @ keys.transpose(-1, -2) / math.sqrt(self.head_dim)
+        probs = self.attention_dropout(masked_softmax(logits, keep))
+        heads = probs @ values  # [B, h, S_q, d/h]
+        b, _, s, _ = heads.shape
+        return heads.transpose(1, 2).reshape(b, s, self.heads * self.head_dim)
+
+    def _finish(self, q: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
+        r = self.attention_norm(q + heads)
+        return self.ff_norm(r + self.ff_outer(torch.relu(self.ff_inner(r))))
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        slots = q.shape[1]
+        past_or_now = torch.ones(slots, slots, dtype=torch.bool, device=q.device).tril()
+        heads = self._attend(
+            self._split(self.query(q)), self._split(self.key(q)), self._split(self.value(q)), past_or_now
+        )
+        return self._finish(q, heads)
+
+    def step(
+        self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One new position q [1, 1, d] against cached keys/values [1, h, t, d/h]."""
+        keys = torch.cat([keys, self._split(self.key(q))], dim=2)
+        values = torch.cat([values, self._split(self.value(q))], dim=2)
+        keep = torch.ones(1, keys.shape[2], dtype=torch.bool, device=q.device)
+        heads = self._attend(self._split(self.query(q)), keys, values, keep)
+        return self._finish(q, heads), keys, values
+
+
+@dataclass(frozen=True)
+class RSSNStreamState:
+    """What later utterances of one live conversation need from the earlier ones."""
+
+    position: int  # index of the next utterance
+    utterances: torch.Tensor  # [t, d_u] utterance vectors U (similarity features S)
+    mhch_keys: torch.Tensor  # [t, D] M rows (MHCH->SSA keys)
+    customer_values: torch.Tensor  # [k, D] P rows of customer utterances (SSA->MHCH keys)
+    lstm_state: tuple[torch.Tensor, torch.Tensor] | None  # MHCH LSTM (h, c)
+    attention_keys: torch.Tensor  # [1, heads, t, D/heads] transformer keys of previous q
+    attention_values: torch.Tensor  # [1, heads, t, D/heads]
+    pool_logits: torch.Tensor  # [t] satisfaction pooling logits e_t
+    local_sentiment: torch.Tensor  # [t, 3] ℓ_t
+    is_customer: torch.Tensor  # [t] bool
+
+
+class RSSN(MHCHModel):
+    """RSSN over collated batches; scatters flat utterance vectors into ``config.slots`` slots.
+
+    ``packed=False`` is the original's padded computation (every dialogue padded to all slots,
+    every utterance to ``token_slots`` tokens, the encoder run on all B·slots rows); it is
+    only for the packed-vs-padded benchmark and gives the same outputs in eval mode.
+    """
+
+    def __init__(
+        self,
+        config: RSSNConfig,
+        vocab_size: int,
+        embeddings: np.ndarray | None = None,
+        packed: bool = True,
+    ) -> None:
+        super().__init__()
+        if vocab_size < 2:
+            raise ValueError(f"vocab_size must be >= 2 (padding and unknown ids), got {vocab_size}")
+        c = config
+        self.config = config
+        self.packed = packed
+        self.is_causal = c.mode == "causal"
+        hidden, dense = c.rnn_dim, c.dense_dim
+
+        self.embedding = nn.Embedding(vocab_size, c.embedding_dim, padding_idx=0)
+        _init_embedding(self.embedding.weight, embeddings)
+        self.embedding_dropout = nn.Dropout(c.dropout)
+        self.token_encoder = PackedBiLSTM(
+            c.embedding_dim,
+            hidden,
+            input_dropout=c.dropout,
+            output_dropout=c.dropout,
+            separate_direction_inputs=True,
+        )
+        _init_lstm_like_tf(self.token_encoder.forward_rnn)
+        _init_lstm_like_tf(self.token_encoder.backward_rnn)
+        self.word_attention = WordAttention(2 * hidden, c.attention_size, masked=c.word_attention_mask)
+        self.fusion = _dense(4 * hidden, hidden) if c.utterance_vector == "cem" else None
+        self.utterance_dim = 4 * hidden + (hidden if self.fusion is not None else 0)
+        self.utterance_dropout = nn.Dropout(c.dropout)
+
+        self.mhch_projection = _dense(self.utterance_dim + c.slots, dense)
+        self.ssa_projection = _dense(self.utterance_dim + c.slots, dense)
+        self.projection_dropout = nn.Dropout(c.dropout)
+        self.sharing = _dense(2 * dense, dense)  # W_g on [c_i; m_i]
+        self.ssa_norm = _layer_norm(dense)  # q_i = LN(p_i + d_i)
+
+        self.mhch_lstm = nn.LSTM(dense, hidden, batch_first=True)
+        _init_lstm_like_tf(self.mhch_lstm)
+        self.mhch_dropout = nn.Dropout(c.dropout)
+        self.handoff_head = _dense(hidden, 2)
+
+        self.context_block = SentimentContextBlock(dense, c.heads, c.ff_dim, c.dropout)
+        self.sentiment_head = _dense(dense, 3)
+        self.pool_weight = nn.Parameter(torch.randn(dense, c.attention_size) * POOLING_STD)
+        self.pool_bias = nn.Parameter(torch.randn(c.attention_size) * POOLING_STD)
+        self.pool_context = nn.Parameter(torch.randn(c.attention_size) * POOLING_STD)
+        # π_i = softmax(0..S-1)_i, static over the fixed slots whatever the dialogue length (D11).
+        positions = torch.arange(c.slots, dtype=torch.float32)
+        self.register_buffer("position_weights", torch.softmax(positions, dim=0), persistent=False)
+
+    @property
+    def truncation(self) -> Truncation:
+        """How batches for this model must be collated (the original's 50 × 64 by default)."""
+        return Truncation(max_utterances=self.config.slots, max_tokens=self.config.token_slots)
+
+    # ----------------------------------------------------------------- offline
+
+    def forward(self, batch: Batch) -> ModelOutput:
+        self._check_batch(batch)
+        slots = self.config.slots
+        bsz, length = batch.mask.shape
+        valid = batch.mask.new_zeros(bsz, slots)
+        valid[:, :length] = batch.mask
+        customer = batch.mask.new_zeros(bsz, slots)
+        customer[:, :length] = batch.is_customer & batch.mask
+
+        handoff, sentiment, satisfaction, pooling = self._dialogue(
+            self._utterance_grid(batch), valid, customer
+        )
+        return ModelOutput(
+            handoff_probs=handoff[:, :length],
+            sentiment_probs=sentiment[:, :length],
+            satisfaction_probs=satisfaction,
+            pooling_weights=pooling[:, :length],
+        )
+
+    def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
+        handoff = handoff_nll(output.handoff_probs, batch)
+        satisfaction = satisfaction_nll(output.satisfaction_probs, batch)
+        total = handoff + self.config.eta_s * satisfaction
+        parts = {"handoff": float(handoff.detach()), "satisfaction": float(satisfaction.detach())}
+        if self.config.sentiment_loss_weight > 0:
+            sentiment = customer_sentiment_nll(output.sentiment_probs, batch)
+            total = total + self.config.sentiment_loss_weight * sentiment
+            parts["sentiment"] = float(sentiment.detach())
+        return LossTerms(total=total, parts=parts)
+
+    def _check_batch(self, batch: Batch) -> None:
+        c = self.config
+        if batch.max_dialogue_length > c.slots:
+            raise ValueError(
+                f"batch holds a dialogue of {batch.max_dialogue_length} utterances but RSSN has "
+                f"{c.slots} slots; collate with the model's truncation ({self.truncation})"
+            )
+        longest = int(batch.token_lengths.max()) if batch.token_lengths.numel() else 0
+        if longest > c.token_slots:
+            raise ValueError(
+                f"batch holds an utterance of {longest} tokens but RSSN has {c.token_slots} token "
+                f"slots; collate with the model's truncation ({self.truncation})"
+            )
+        vocab = self.embedding.num_embeddings
+        if batch.token_ids.numel() and int(batch.token_ids.max()) >= vocab:
+            raise ValueError(
+                f"token id {int(batch.token_ids.max())} is outside the embedding table of {vocab} rows; "
+                "the model was built for another vocabulary"
+            )
+
+    def _encode_tokens(self, token_ids: torch.Tensor, lengths: torch.Tensor, padded: bool) -> torch.Tensor:
+        """Token rows [N, L] -> [a; s] [N, 4H]; zero-length rows give zero vectors."""
+        embedded = self.embedding_dropout(self.embedding(token_ids))
+        outputs, final = self.token_encoder(embedded, lengths, packed=not padded)
+        attended = self.word_attention(outputs, lengths, self.config.token_slots, padded=padded)
+        return torch.cat([attended, final], dim=-1)
+
+    def _finish_utterances(self, vectors: torch.Tensor) -> torch.Tensor:
+        """[a; s] -> utterance vector u (RSSN) or [tanh(Dense([a; s])); a; s] (CEM), dropped out.
+        Applied to the slot grid: in the CEM variant a padded slot becomes [tanh(b); 0], as in CEM.py."""
+        if self.fusion is not None:
+            vectors = torch.cat([torch.tanh(self.fusion(vectors)), vectors], dim=-1)
+        return self.utterance_dropout(vectors)
+
+    def _utterance_grid(self, batch: Batch) -> torch.Tensor:
+        """Utterance vectors on the fixed slot grid [B, S, d_u]; padded slots hold [a; s] = 0."""
+        c = self.config
+        bsz, length = batch.mask.shape
+        if self.packed:
+            flat = self._encode_tokens(batch.token_ids, batch.token_lengths, padded=False)
+            grid = flat.new_zeros(bsz, c.slots, flat.shape[-1])
+            grid[:, :length][batch.mask] = flat
+            return self._finish_utterances(grid)
+        # The original's way: every slot and every token position goes through the encoder.
+        width = batch.token_ids.shape[1]
+        ids = batch.token_ids.new_zeros(bsz, c.slots, c.token_slots)
+        ids[:, :length][batch.mask] = nn.functional.pad(batch.token_ids, (0, c.token_slots - width))
+        lengths = batch.token_lengths.new_zeros(bsz, c.slots)
+        lengths[:, :length][batch.mask] = batch.token_lengths
+        flat = self._encode_tokens(ids.view(-1, c.token_slots), lengths.view(-1), padded=True)
+        return self._finish_utterances(flat.view(bsz, c.slots, -1))
+
+    def _dialogue(
+        self, utterances: torch.Tensor, valid: torch.Tensor, customer: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Slot grid [B, S, d_u] -> (y [B,S,2], ℓ [B,S,3], z [B,3], ω [B,S])."""
+        slots = self.config.slots
+        causal = self.is_causal
+        past_or_now = torch.ones(slots, slots, dtype=torch.bool, device=utterances.device).tril()
+
+        # Universal context: raw similarities with earlier utterances only (j < i).
+        similarity = (utterances @ utterances.transpose(1, 2)).tril(-1)
+        context = torch.cat([utterances, similarity], dim=-1)
+        mhch = self.projection_dropout(torch.relu(self.mhch_projection(context)))  # M
+        ssa = self.projection_dropout(torch.relu(self.ssa_projection(context)))  # P
+
+        # SSA -> MHCH, role-selected. Faithful: only query rows are masked (agent and padded
+        # rows come out uniform over all slots). Causal: keys are earlier-or-current customers.
+        scores = mhch @ ssa.transpose(1, 2)
+        if causal:
+            beta = masked_softmax(scores, customer[:, None, :] & past_or_now)
+            shared = (beta @ ssa).masked_fill(~customer[..., None], 0.0)
+        else:
+            beta = masked_softmax(scores, customer[:, :, None])
+            shared = beta @ ssa
+        fused = torch.relu(self.sharing(torch.cat([shared, mhch], dim=-1)))
+        states, _ = self.mhch_lstm(fused)
+        states = self.mhch_dropout(states) * valid[..., None].to(states.dtype)  # TF zeroes past n_b
+        handoff = torch.softmax(self.handoff_head(states), dim=-1)
+
+        # MHCH -> SSA: rows scaled by the static position weights π_i; no role mask.
+        scores = (ssa @ mhch.transpose(1, 2)) * self.position_weights[None, :, None]
+        keep = valid[:, :, None] & valid[:, None, :] & past_or_now if causal else valid[:, :, None]
+        gamma = masked_softmax(scores, keep)
+        queries = self.ssa_norm(ssa + gamma @ mhch)
+        features = self.context_block(queries)
+        sentiment = torch.softmax(self.sentiment_head(features), dim=-1)
+
+        # Role-selected pooling. Faithful: a dialogue without customers pools uniformly over all
+        # slots (D19); causal pools uniformly over its own utterances, so padding never counts.
+        logits = torch.tanh(features @ self.pool_weight + self.pool_bias) @ self.pool_context
+        keep = customer
+        if causal:
+            no_customer = ~customer.any(dim=1, keepdim=True)
+            keep = customer | (no_customer & valid)
+            logits = logits.masked_fill(no_customer, 0.0)
+        pooling = masked_softmax(logits, keep)
+        satisfaction = (pooling[..., None] * sentiment).sum(dim=1)
+        return handoff, sentiment, satisfaction, pooling
+
+    # --------------------------------------------------------------- streaming
+
+    def init_stream(self) -> RSSNStreamState:
+        self._require_causal()
+        ref = self.pool_weight
+        dense, heads = self.config.dense_dim, self.config.heads
+        empty_heads = ref.new_zeros(1, heads, 0, dense // heads)
+        return RSSNStreamState(
+            position=0,
+            utterances=ref.new_zeros(0, self.utterance_dim),
+            mhch_keys=ref.new_zeros(0, dense),
+            customer_values=ref.new_zeros(0, dense),
+            lstm_state=None,
+            attention_keys=empty_heads,
+            attention_values=empty_heads,
+            pool_logits=ref.new_zeros(0),
+            local_sentiment=ref.new_zeros(0, 3),
+            is_customer=torch.zeros(0, dtype=torch.bool, device=ref.device),
+        )
+
+    @torch.no_grad()
+    def stream_step(self, state: RSSNStreamState, utterance: Batch) -> tuple[ModelOutput, RSSNStreamState]:
+        """Score one new utterance (``collate([Dialogue(id, [u])], model.truncation)``) without
+        re-encoding earlier ones. Outputs equal the offline causal forward at this position;
+        the satisfaction and pooling weight are those of the conversation so far. Call
+        ``model.eval()`` first (dropout would otherwise apply). The given state is not changed."""
+        self._require_causal()
+        if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
+            raise ValueError(
+                "stream_step takes one new utterance (B=1, T=1), got a batch of "
+                f"{utterance.batch_size} dialogues × {utterance.max_dialogue_length} utterances"
+            )
+        t = state.position
+        if t >= self.config.slots:
+            raise ValueError(
+                f"conversation already has {t} utterances, the model's {self.config.slots} slots; "
+                "RSSN cannot score utterance beyond its slot count"
+            )
+        self._check_batch(utterance)
+        is_customer = bool(utterance.is_customer[0, 0])
+
+        u = self._finish_utterances(
+            self._encode_tokens(utterance.token_ids, utterance.token_lengths, padded=False)
+        )
+        similarity = u.new_zeros(1, self.config.slots)
+        similarity[0, :t] = state.utterances @ u[0]
+        context = torch.cat([u, similarity], dim=-1)
+        m = torch.relu(self.mhch_projection(context))  # [1, D]
+        p = torch.relu(self.ssa_projection(context))
+
+        customer_values = torch.cat([state.customer_values, p]) if is_customer else state.customer_values
+        if is_customer:
+            shared = torch.softmax(m @ customer_values.T, dim=-1) @ customer_values
+        else:
+            shared = torch.zeros_like(m)
+        fused = torch.relu(self.sharing(torch.cat([shared, m], dim=-1)))
+        lstm_out, lstm_state = self.mhch_lstm(fused[None], state.lstm_state)
+        handoff = torch.softmax(self.handoff_head(lstm_out[0]), dim=-1)  # [1, 2]
+
+        mhch_keys = torch.cat([state.mhch_keys, m])
+        gamma = torch.softmax((p @ mhch_keys.T) * self.position_weights[t], dim=-1)
+        q = self.ssa_norm(p + gamma @ mhch_keys)
+        features, keys, values = self.context_block.step(
+            q[None], state.attention_keys, state.attention_values
+        )
+        features = features[0]
+        sentiment = torch.softmax(self.sentiment_head(features), dim=-1)  # [1, 3]
+
+        logit = torch.tanh(features @ self.pool_weight + self.pool_bias) @ self.pool_context
+        pool_logits = torch.cat([state.pool_logits, logit])
+        local = torch.cat([state.local_sentiment, sentiment])
+        customers = torch.cat([state.is_customer, torch.tensor([is_customer], device=u.device)])
+        if bool(customers.any()):
+            pooling = masked_softmax(pool_logits, customers)
+        else:  # no customer yet: uniform, as the offline causal pooling
+            pooling = torch.full_like(pool_logits, 1.0 / len(pool_logits))
+        satisfaction = pooling @ local
+
+        output = ModelOutput(
+            handoff_probs=handoff.view(1, 1, 2),
+            sentiment_probs=sentiment.view(1, 1, 3),
+            satisfaction_probs=satisfaction.view(1, 3),
+            pooling_weights=pooling[-1:].view(1, 1),
+        )
+        new_state = RSSNStreamState(
+            position=t + 1,
+            utterances=torch.cat([state.utterances, u]),
+            mhch_keys=mhch_keys,
+            customer_values=customer_values,
+            lstm_state=lstm_state,
+            attention_keys=keys,
+            attention_values=values,
+            pool_logits=pool_logits,
+            local_sentiment=local,
+            is_customer=customers,
+        )
+        return output, new_state
+
+    def _require_causal(self) -> None:
+        if not self.is_causal:
+            raise NotImplementedError(
+                "RSSN in faithful mode is not causal (handoff at t attends to later utterances); "
+                "train with mode=causal to serve live"
+            )
+
+
+def customer_sentiment_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """-log(ℓ_t[gold] + 1e-9) over labelled customer utterances, per dialogue then batch (D12)."""
+    scored = batch.mask & batch.is_customer & (batch.sentiment != IGNORE)
+    gold = batch.sentiment.clamp(min=0)
+    p_gold = probs.gather(-1, gold.unsqueeze(-1)).squeeze(-1)
+    return dialogue_mean(-torch.log(p_gold + LOG_EPS), scored)
+
+
+def _init_embedding(weight: torch.Tensor, pretrained: np.ndarray | None) -> None:
+    """Random N(0, 0.1²) rows, the pretrained vectors copied over the first rows, row 0 zero."""
+    rows, dim = weight.shape
+    with torch.no_grad():
+        weight.normal_(0.0, EMBEDDING_STD)
+        if pretrained is not None:
+            vectors = np.asarray(pretrained)
+            if vectors.ndim != 2 or vectors.shape[1] != dim or vectors.shape[0] > rows:
+                raise ValueError(
+                    f"pretrained embeddings have shape {vectors.shape}; RSSN needs [at most {rows} rows, "
+                    f"{dim}] (vocab_size × embedding_dim)"
+                )
+            if not np.isfinite(vectors).all():
+                raise ValueError("pretrained embeddings contain NaN or infinite values")
+            weight[: vectors.shape[0]] = torch.from_numpy(vectors.astype(np.float32))
+        weight[0] = 0.0
+
+
+def build_rssn(config: ModelConfig, data: DataInfo) -> RSSN:
+    if not isinstance(config, RSSNConfig):
+        raise TypeError(f"RSSN needs an RSSNConfig, got {type(config).__name__}")
+    return RSSN(config, data.vocab_size, data.embeddings)
+
+
+register(
+    ModelSpec(
+        name="rssn",
+        description=(
+            "RSSN (Liu et al. 2021): role-selected sharing network for joint handoff and "
+            "satisfaction; mode=causal for live serving, utterance_vector=cem for CEM's backbone"
+        ),
+        config_cls=RSSNConfig,
+        build=build_rssn,
+        training=TrainingDefaults(
+            lr=1.5e-3,
+            weight_decay=3e-5,
+            epochs=80,
+            batch_size=128,
+            selection_metric="macro_f1+satisfaction_macro_f1",
+            truncation=(50, 64),
+        ),
+    )
+)
