@@ -1,0 +1,149 @@
+"""`mhch data list|download|verify|stats|export`: thin wrappers over mhch.data."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, TypeVar
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from mhch.cli.main import data_app
+from mhch.data.download import (
+    ABSENT,
+    DOWNLOADED,
+    FAILED,
+    MISMATCH,
+    PRESENT,
+    FileResult,
+    download_dataset,
+    verify_dataset,
+)
+from mhch.data.readers.jsonl import write_jsonl
+from mhch.data.registry import DATASETS, load_dataset, present_files, resolve_data_dir
+from mhch.data.stats import dataset_stats, stats_table
+
+console = Console()
+errors = Console(stderr=True)
+ERROR_EXIT = 2
+
+DataDirOption = Annotated[
+    Path | None,
+    typer.Option("--data-dir", help="Data directory (default: $MHCH_DATA_DIR or ~/.cache/mhch/data)."),
+]
+_T = TypeVar("_T")
+
+
+@contextmanager
+def _clean_errors() -> Iterator[None]:
+    """Library errors become one line on stderr and exit code 2, not a traceback."""
+    try:
+        yield
+    except (ValueError, OSError) as err:  # DatasetError, MissingDataError, UnsafePickleError included
+        errors.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(ERROR_EXIT) from None
+
+
+def _run(action: Callable[[], _T]) -> _T:
+    with _clean_errors():
+        return action()
+
+
+@data_app.command("list")
+def list_datasets(data_dir: DataDirOption = None) -> None:
+    """Registered datasets, their format, and which of their files are present."""
+    directory = resolve_data_dir(data_dir)
+    table = Table(title=f"datasets under {directory}")
+    for column in ("name", "format", "present", "missing"):
+        table.add_column(column)
+    for spec in DATASETS.values():
+        present, missing = present_files(spec, directory)
+        if not spec.files:
+            table.add_row(spec.name, spec.format, "(generated, no files)", "")
+            continue
+        table.add_row(
+            spec.name,
+            spec.format,
+            ", ".join(f.path for f in present) or "-",
+            ", ".join(f.path for f in missing) or "-",
+        )
+    console.print(table)
+
+
+@data_app.command("download")
+def download(
+    name: Annotated[str, typer.Argument(help="Dataset name (see `mhch data list`).")],
+    data_dir: DataDirOption = None,
+    base_url: Annotated[
+        str | None,
+        typer.Option("--base-url", help="Mirror of raw.githubusercontent.com (or $MHCH_DOWNLOAD_BASE_URL)."),
+    ] = None,
+) -> None:
+    """Fetch a dataset's original files, verifying each checksum before keeping it."""
+
+    def report(result: FileResult) -> None:
+        marks = {PRESENT: "already present", DOWNLOADED: "downloaded", FAILED: "FAILED"}
+        suffix = f": {result.detail}" if result.status == FAILED else ""
+        console.print(f"{result.path}: {marks[result.status]}{suffix}", markup=False, highlight=False)
+
+    results = _run(lambda: download_dataset(name, data_dir, base_url, on_result=report))
+    failed = [r for r in results if r.status == FAILED]
+    if failed:
+        errors.print(f"error: {len(failed)} of {len(results)} files of {name!r} could not be downloaded")
+        raise typer.Exit(ERROR_EXIT)
+
+
+@data_app.command("verify")
+def verify(name: Annotated[str, typer.Argument()], data_dir: DataDirOption = None) -> None:
+    """Check the sha256 (or git blob id) of every present file of a dataset."""
+    results = _run(lambda: verify_dataset(name, data_dir))
+    for r in results:
+        detail = f" ({r.detail})" if r.detail else ""
+        console.print(f"{r.path}: {r.status}{detail}", markup=False, highlight=False)
+    bad = [r for r in results if r.status == MISMATCH]
+    if bad:
+        errors.print(f"error: {len(bad)} file(s) of {name!r} do not match their published checksum")
+        raise typer.Exit(ERROR_EXIT)
+    if all(r.status == ABSENT for r in results):
+        errors.print(f"error: no file of {name!r} is present under {resolve_data_dir(data_dir)}")
+        raise typer.Exit(ERROR_EXIT)
+
+
+@data_app.command("stats")
+def stats(
+    name: Annotated[str, typer.Argument(help="Dataset name or .json/.jsonl path.")],
+    data_dir: DataDirOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+) -> None:
+    """Dialogue, handoff-label and satisfaction counts per part and pooled (the papers' Table 2)."""
+    result = _run(lambda: dataset_stats(load_dataset(name, data_dir)))
+    if as_json:
+        typer.echo(json.dumps(result.to_dict(), indent=2))
+    else:
+        console.print(stats_table(result))
+
+
+@data_app.command("export")
+def export(
+    name: Annotated[str, typer.Argument(help="Dataset name or .json/.jsonl path.")],
+    out: Annotated[Path, typer.Option("--out", help="Output .jsonl file.")],
+    part: Annotated[
+        str | None, typer.Option("--part", help="Only this part (train, eval, test, all).")
+    ] = None,
+    data_dir: DataDirOption = None,
+) -> None:
+    """Write a dataset (or one part) as mhch JSON Lines."""
+
+    def run() -> int:
+        dataset = load_dataset(name, data_dir)
+        if part is not None and part not in dataset.parts:
+            raise ValueError(f"dataset {name!r} has no part {part!r} (parts: {', '.join(dataset.parts)})")
+        dialogues = dataset.parts[part] if part is not None else dataset.all_dialogues()
+        return write_jsonl(dialogues, out)
+
+    count = _run(run)
+    console.print(f"wrote {count} dialogues to {out}", markup=False, highlight=False)

@@ -1,0 +1,72 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+from mhch.data.readers.jsonl import read_jsonl
+
+runner = CliRunner()
+
+
+def test_list_shows_present_and_missing_files(data_dir: Path) -> None:
+    result = runner.invoke(app, ["data", "list", "--data-dir", str(data_dir)], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    rows = {line.split("│")[1].strip(): line for line in result.output.splitlines() if line.count("│") == 5}
+    assert "clothing/eval.pkl, clothing/test.pkl, clothing/vocab.pkl" in rows["clothing"]
+    assert rows["clothing"].rstrip("│ ").endswith("clothing/train.pkl")
+    assert "makeup2/train.pkl, makeup2/vocab.pkl" in rows["makeup2"]
+    assert "ssa/makeup.zip" in rows["ssa-makeup"]
+
+
+def test_stats_json(data_dir: Path) -> None:
+    result = runner.invoke(app, ["data", "stats", "makeup2", "--data-dir", str(data_dir), "--json"])
+    assert result.exit_code == 0, result.output
+    stats = json.loads(result.output)
+    pooled = stats["parts"]["pooled"]
+    assert (pooled["dialogues"], pooled["transferable"], pooled["normal"]) == (708, 1634, 16732)
+    assert pooled["satisfaction"] == {"unsatisfied": 236, "met": 236, "well_satisfied": 236}
+
+
+def test_stats_table(data_dir: Path) -> None:
+    result = runner.invoke(app, ["data", "stats", "clothing", "--data-dir", str(data_dir)])
+    assert result.exit_code == 0
+    pooled = next(line for line in result.output.splitlines() if line.strip().startswith("pooled"))
+    assert pooled.split()[:6] == ["pooled", "700", "6853", "9.79", "1321", "5532"]
+
+
+@pytest.mark.parametrize("name", ["clothing", "makeup2"])
+def test_export_reads_back_identical(tmp_path: Path, data_dir: Path, name: str, request) -> None:
+    out = tmp_path / f"{name}.jsonl"
+    result = runner.invoke(app, ["data", "export", name, "--out", str(out), "--data-dir", str(data_dir)])
+    assert result.exit_code == 0, result.output
+    assert "wrote 700 dialogues" in result.output or "wrote 708 dialogues" in result.output
+    assert read_jsonl(out) == request.getfixturevalue(name).all_dialogues()
+
+
+def test_export_one_part(tmp_path: Path, data_dir: Path, makeup2) -> None:
+    out = tmp_path / "eval.jsonl"
+    args = ["data", "export", "makeup2", "--part", "eval", "--out", str(out), "--data-dir", str(data_dir)]
+    assert runner.invoke(app, args).exit_code == 0
+    assert read_jsonl(out) == makeup2.parts["eval"]
+    result = runner.invoke(app, [*args[:3], "--part", "train", *args[5:]])
+    assert result.exit_code == 2 and "has no part 'train'" in result.output
+
+
+def test_library_errors_are_one_line_with_exit_2(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app, ["data", "stats", "makeup1", "--data-dir", str(tmp_path)], env={"COLUMNS": "300"}
+    )
+    assert result.exit_code == 2
+    assert "Traceback" not in result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and len(lines[0]) > 100  # never wrapped, whatever the terminal width
+    assert lines[0].startswith("error: dataset 'makeup1': missing under")
+    assert "mhch data download makeup1" in lines[0]
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"session": [{"content": "x", "role": "robot"}]}\n', encoding="utf-8")
+    result = runner.invoke(app, ["data", "stats", str(bad)])
+    assert result.exit_code == 2 and "role must be one of b, b2c, c, c2b" in result.output

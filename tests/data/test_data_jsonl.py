@@ -1,0 +1,111 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mhch.data.readers import DatasetError
+from mhch.data.readers.jsonl import (
+    dialogue_to_record,
+    iter_jsonl,
+    read_jsonl,
+    record_to_dialogue,
+    write_jsonl,
+)
+from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
+
+
+def _dialogues() -> list[Dialogue]:
+    return [
+        Dialogue(
+            id="d0",
+            satisfaction=Satisfaction.WELL_SATISFIED,
+            utterances=[
+                Utterance(
+                    Role.CUSTOMER,
+                    token_ids=[4, 2137],
+                    label=Handoff.TRANSFERABLE,
+                    sentiment=Sentiment.NEGATIVE,
+                    features={"tf": [0.16625173389911652, 1 / 3], "pos": [1, 2], "raw_length": 2},
+                ),
+                Utterance(
+                    Role.AGENT, token_ids=[], label=Handoff.NORMAL, features={"sentiment_score": -0.05}
+                ),
+            ],
+        ),
+        Dialogue(id="d1", utterances=[Utterance(Role.AGENT, text="亲，您好")]),
+    ]
+
+
+def test_write_then_read_gives_equal_dialogues(tmp_path: Path) -> None:
+    path = tmp_path / "out.jsonl"
+    assert write_jsonl(iter(_dialogues()), path) == 2
+    assert read_jsonl(path) == _dialogues()
+    assert not (tmp_path / "out.part").exists()
+
+
+def test_enums_are_written_by_name(tmp_path: Path) -> None:
+    record = dialogue_to_record(_dialogues()[0])
+    assert record["mhch"] == 1
+    assert record["satisfaction"] == "well_satisfied"
+    first = record["utterances"][0]
+    assert (first["role"], first["label"], first["sentiment"]) == ("customer", "transferable", "negative")
+    second = dialogue_to_record(_dialogues()[1])["utterances"][0]
+    assert second["token_ids"] is None and second["label"] is None and second["text"] == "亲，您好"
+
+
+def test_failed_write_leaves_neither_file_nor_part(tmp_path: Path) -> None:
+    path = tmp_path / "out.jsonl"
+
+    def broken():
+        yield _dialogues()[0]
+        raise RuntimeError("generator failed")
+
+    with pytest.raises(RuntimeError):
+        write_jsonl(broken(), path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_errors_name_file_and_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.jsonl"
+    good = json.dumps(dialogue_to_record(_dialogues()[1]), ensure_ascii=False)
+    bad = dialogue_to_record(_dialogues()[0])
+    bad["utterances"][0]["label"] = "maybe"
+    path.write_text(good + "\n\n" + json.dumps(bad) + "\n", encoding="utf-8")
+    with pytest.raises(
+        DatasetError, match=r"bad\.jsonl:3: utterance 0: label must be one of normal, transferable"
+    ):
+        read_jsonl(path)
+    path.write_text(good + "\n{not json\n", encoding="utf-8")
+    it = iter_jsonl(path)
+    assert next(it) == _dialogues()[1]
+    with pytest.raises(DatasetError, match=r"bad\.jsonl:2: invalid JSON"):
+        next(it)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r.pop("mhch"), "not an mhch record"),
+        (lambda r: r.update(utterances=[]), "has no utterances"),
+        (lambda r: r["utterances"][0].update(role="robot"), "role must be 'customer' or 'agent'"),
+        (lambda r: r["utterances"][0].update(token_ids=[1, -2]), "token_ids must be a list of non-negative"),
+        (lambda r: r.update(satisfaction="happy"), "satisfaction must be one of"),
+    ],
+)
+def test_bad_records_are_rejected(change, message: str) -> None:
+    record = dialogue_to_record(_dialogues()[0])
+    change(record)
+    with pytest.raises(DatasetError, match=message):
+        record_to_dialogue(record, "f.jsonl:7")
+
+
+def test_numpy_feature_values_are_written_as_plain_numbers(tmp_path: Path) -> None:
+    d = Dialogue(
+        "n", [Utterance(Role.AGENT, token_ids=[1], features={"tf": np.array([0.5]), "n": np.int64(3)})]
+    )
+    write_jsonl([d], tmp_path / "n.jsonl")
+    (back,) = read_jsonl(tmp_path / "n.jsonl")
+    assert back.utterances[0].features == {"tf": [0.5], "n": 3}
