@@ -1,0 +1,216 @@
+"""CEM, the Causal-Enhance Module (Zhong et al., EMNLP 2022), as a wrapper around any MHCH model.
+
+CEM adds no parameters (cem.md §0.1). It reads the backbone's output and
+  (U) rescales the handoff distribution by a user state built from the backbone's local
+      sentiment (mhch.cem.user_state, mhch.cem.adjustment), and/or
+  (C) adds the cost simulator's losses on the (adjusted) transfer probabilities (mhch.cem.cost).
+The loss is L = L_h + eta_s L_s + eta_c L_c (+ the backbone's optional sentiment CE); the L2 term is
+the optimiser's coupled weight decay. With the cost part on and ``pre_epochs > 0`` the first
+epochs minimise L_cpre + eta_s L_s instead (D9); the trainer switches phases through
+``on_epoch_start(epoch)`` with epochs numbered from 1, as the trainer numbers them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from mhch.cem.adjustment import adjust, deneutralise
+from mhch.cem.config import CEMConfig, CEMSettings
+from mhch.cem.cost import cost_loss, cost_pretrain_loss
+from mhch.cem.handoff_loss import handoff_loss
+from mhch.cem.user_state import MissingUserNetworkError, RunningUserState, compute_user_state
+from mhch.data.batching import Batch
+from mhch.models.base import LossTerms, MHCHModel, ModelOutput, satisfaction_nll
+
+
+@dataclass(frozen=True)
+class CEMStreamState:
+    backbone: Any  # the backbone's own opaque stream state
+    user_state: RunningUserState | None
+
+
+class CEM(MHCHModel):
+    """``CEM(backbone, config)`` is itself an MHCHModel.
+
+    forward returns the adjusted ``handoff_probs`` (what metrics and argmax use), the
+    backbone's other outputs, and in ``extras``: ``raw_handoff_probs`` (the backbone's) and,
+    for the U/full variants, ``user_state`` [B, T, 3] and ``user_state_factors`` [B, T, 2]
+    (the de-neutralised channels, ordered (normal, transferable)).
+    """
+
+    def __init__(self, backbone: MHCHModel, config: CEMConfig | None = None) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.config = config if config is not None else CEMConfig()
+        self.settings: CEMSettings = self.config.settings()
+        self.slots = self._slot_count() if self._needs_slots() else self.settings.us_slots
+        self.pretraining = self._in_pretraining(1)
+
+    # ----- configuration ------------------------------------------------------------------
+    @property
+    def preset(self) -> str:
+        return self.settings.preset
+
+    def describe(self) -> dict[str, Any]:
+        """What produced this model's results: preset, variant and every resolved switch."""
+        return {**self.settings.describe(), "us_slots": self.slots, "causal": self.is_causal}
+
+    @property
+    def is_causal(self) -> bool:  # type: ignore[override]
+        """Causal only with a causal backbone and a user state that ignores later utterances:
+        none at all (variant "c") or ``us_mode="paper"`` with ``us_length="slots"``."""
+        return bool(getattr(self.backbone, "is_causal", False)) and self._user_state_is_causal()
+
+    def _user_state_is_causal(self) -> bool:
+        s = self.settings
+        return not s.uses_user_state or (s.us_mode == "paper" and s.us_length == "slots")
+
+    def _needs_slots(self) -> bool:
+        return self.settings.uses_user_state and self.settings.us_length == "slots"
+
+    def _slot_count(self) -> int:
+        if self.settings.us_slots is not None:
+            return self.settings.us_slots
+        slots = getattr(getattr(self.backbone, "config", None), "slots", None)
+        if not isinstance(slots, int):
+            raise ValueError(
+                f"us_length='slots' needs a slot count, but {type(self.backbone).__name__} has no "
+                "config.slots; set us_slots in the CEM config"
+            )
+        return slots
+
+    # ----- training phases ----------------------------------------------------------------
+    def _in_pretraining(self, epoch: int) -> bool:
+        return self.settings.uses_cost and epoch <= self.settings.pre_epochs
+
+    def on_epoch_start(self, epoch: int) -> None:
+        """Trainer hook: epochs ``1 .. pre_epochs`` pretrain the cost simulator (D9)."""
+        self.pretraining = self._in_pretraining(epoch)
+        hook = getattr(self.backbone, "on_epoch_start", None)
+        if callable(hook):
+            hook(epoch)
+
+    # ----- forward ------------------------------------------------------------------------
+    def forward(self, batch: Batch) -> ModelOutput:
+        output = self.backbone(batch)
+        extras = dict(output.extras)
+        extras["raw_handoff_probs"] = output.handoff_probs
+        probs = output.handoff_probs
+        if self.settings.uses_user_state:
+            s = self.settings
+            try:
+                state = compute_user_state(output, batch, s.us_mode, s.us_roles, s.us_length, self.slots)
+            except MissingUserNetworkError as err:
+                raise MissingUserNetworkError(
+                    f"CEM variant {s.variant!r} on {type(self.backbone).__name__}: {err}"
+                ) from None
+            factors = deneutralise(state.values, s.pairing)
+            probs = adjust(probs, factors, state.has_state, state.force_normal, s.adjust_norm)
+            extras["user_state"] = state.values
+            extras["user_state_factors"] = factors
+        return ModelOutput(
+            handoff_probs=probs,
+            sentiment_probs=output.sentiment_probs,
+            satisfaction_probs=output.satisfaction_probs,
+            pooling_weights=output.pooling_weights,
+            extras=extras,
+        )
+
+    # ----- loss ---------------------------------------------------------------------------
+    def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
+        s = self.settings
+        probs = output.handoff_probs
+        user_terms, parts = self._user_network_loss(output, batch)
+        if self.pretraining:
+            pretrain = cost_pretrain_loss(probs, batch, s.pretrain_loss)
+            total = pretrain + user_terms
+            parts["cost_pretrain"] = float(pretrain.detach())
+        else:
+            handoff = handoff_loss(probs, batch, s.handoff_loss)
+            total = handoff + user_terms
+            parts["handoff"] = float(handoff.detach())
+            if s.uses_cost:
+                cost = cost_loss(probs, batch, s.cost_loss)
+                total = total + s.eta_c * cost
+                parts["cost"] = float(cost.detach())
+                with torch.no_grad():  # the simulator's fit, logged as the code did
+                    parts["cost_pretrain"] = float(cost_pretrain_loss(probs, batch, s.pretrain_loss))
+        parts["pretrain_phase"] = 1.0 if self.pretraining else 0.0
+        parts["total"] = float(total.detach())
+        return LossTerms(total=total, parts=parts)
+
+    def _user_network_loss(self, output: ModelOutput, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """eta_s * L_s on the backbone's satisfaction head (when it has one), plus the backbone's
+        optional customer-sentiment CE, weighted by its config's ``sentiment_loss_weight``
+        (RSSN's D12 option), exactly as the backbone's own loss adds it."""
+        total = output.handoff_probs.new_zeros(())
+        parts: dict[str, float] = {}
+        if output.satisfaction_probs is not None:
+            satisfaction = satisfaction_nll(output.satisfaction_probs, batch)
+            total = total + self.settings.eta_s * satisfaction
+            parts["satisfaction"] = float(satisfaction.detach())
+        weight = getattr(getattr(self.backbone, "config", None), "sentiment_loss_weight", 0.0)
+        if weight and output.sentiment_probs is not None:
+            from mhch.models.rssn import customer_sentiment_nll  # the backbone's own term, reused
+
+            sentiment = customer_sentiment_nll(output.sentiment_probs, batch)
+            total = total + weight * sentiment
+            parts["sentiment"] = float(sentiment.detach())
+        return total, parts
+
+    # ----- streaming ----------------------------------------------------------------------
+    def init_stream(self) -> CEMStreamState:
+        if not self.is_causal:
+            raise NotImplementedError(self._not_causal_reason())
+        running = (
+            RunningUserState(slots=self.slots, roles=self.settings.us_roles)
+            if self.settings.uses_user_state
+            else None
+        )
+        return CEMStreamState(backbone=self.backbone.init_stream(), user_state=running)
+
+    def stream_step(self, state: CEMStreamState, utterance: Batch) -> tuple[ModelOutput, CEMStreamState]:
+        """One new utterance (B = 1, T = 1); outputs equal the offline forward at its position."""
+        output, backbone_state = self.backbone.stream_step(state.backbone, utterance)
+        extras = dict(output.extras)
+        extras["raw_handoff_probs"] = output.handoff_probs
+        probs = output.handoff_probs
+        running = state.user_state
+        if running is not None:
+            if output.sentiment_probs is None:
+                raise MissingUserNetworkError(
+                    f"CEM variant {self.settings.variant!r} needs the backbone's local sentiment, "
+                    f"but {type(self.backbone).__name__}.stream_step returned none"
+                )
+            running, value, has_state = running.step(
+                output.sentiment_probs[0, 0], bool(utterance.is_customer[0, 0])
+            )
+            values = value[None, None, :]
+            factors = deneutralise(values, self.settings.pairing)
+            has = torch.tensor([[has_state]])
+            probs = adjust(probs, factors, has, torch.zeros_like(has), self.settings.adjust_norm)
+            extras["user_state"] = values
+            extras["user_state_factors"] = factors
+        adjusted = ModelOutput(
+            handoff_probs=probs,
+            sentiment_probs=output.sentiment_probs,
+            satisfaction_probs=output.satisfaction_probs,
+            pooling_weights=output.pooling_weights,
+            extras=extras,
+        )
+        return adjusted, CEMStreamState(backbone=backbone_state, user_state=running)
+
+    def _not_causal_reason(self) -> str:
+        if not getattr(self.backbone, "is_causal", False):
+            return (
+                f"the backbone {type(self.backbone).__name__} is not causal; train it with mode=causal "
+                "to serve live"
+            )
+        s = self.settings
+        return (
+            f"CEM's user state (us_mode={s.us_mode!r}, us_length={s.us_length!r}) depends on later "
+            "utterances; train with us_mode='paper' and us_length='slots' to serve live"
+        )

@@ -1,0 +1,115 @@
+"""The registered CEM models: cem-rssn-u, cem-rssn-c, cem-rssn-full and cem-dami-c.
+
+Each name fixes the backbone and the variant; ``model_params`` are the CEM switches
+(``preset``, ``eta_c``, ...) plus ``backbone: {...}``, the backbone's own parameters.
+The RSSN variants use the 640-d CEM utterance vector (cem.md D1) unless ``backbone``
+says otherwise. DAMI has no user network, so only its cost variant exists.
+
+Training defaults are the paper preset's (cem.md §6, D11, D12: selection on validation handoff
+Macro-F1 for every CEM model, including CEM-DAMI(C), whose DAMI trainer used F1). The code
+preset trained 120 epochs with batch 64; defaults are per model name, so select them on the
+command line: ``mhch train --model cem-rssn-full --param 'preset="code"' --epochs 120 --batch-size 64``
+(or ``epochs``/``batch_size`` in the run config).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import ClassVar, Literal
+
+from pydantic import ValidationError
+
+from mhch.cem.config import CEMConfig
+from mhch.cem.module import CEM
+from mhch.data.batching import DAMI_TRUNCATION, RSSN_TRUNCATION
+from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, get_spec, register
+
+
+class CEMRSSNUConfig(CEMConfig):
+    variant: Literal["u"] = "u"
+
+
+class CEMRSSNCConfig(CEMConfig):
+    variant: Literal["c"] = "c"
+
+
+class CEMRSSNFullConfig(CEMConfig):
+    variant: Literal["full"] = "full"
+
+
+class CEMDAMICConfig(CEMConfig):
+    """The paper gives no pretraining length for DAMI's 30 epochs; the paper preset keeps
+    RSSN's share (20 of 80 epochs, a quarter), i.e. 8 of 30."""
+
+    paper_pre_epochs: ClassVar[int] = 8
+    variant: Literal["c"] = "c"
+
+
+RSSN_TRAINING = TrainingDefaults(
+    lr=1.5e-3,
+    weight_decay=3e-5,
+    epochs=80,
+    batch_size=32,
+    selection_metric="macro_f1",
+    truncation=(RSSN_TRUNCATION.max_utterances, RSSN_TRUNCATION.max_tokens),
+)
+
+DAMI_TRAINING = TrainingDefaults(
+    lr=7.5e-3,
+    weight_decay=1e-4,
+    epochs=30,
+    batch_size=128,
+    selection_metric="macro_f1",
+    truncation=(DAMI_TRUNCATION.max_utterances, DAMI_TRUNCATION.max_tokens),
+)
+
+
+def _backbone_config(name: str, backbone: str, config: CEMConfig) -> ModelConfig:
+    params = dict(config.backbone)
+    if backbone == "rssn":
+        params.setdefault("utterance_vector", "cem")
+        # CEM computes L_s itself with its own eta_s; keep the backbone's record consistent.
+        if params.setdefault("eta_s", config.eta_s) != config.eta_s:
+            raise ValueError(
+                f"{name}: set the satisfaction weight as the CEM parameter eta_s, not backbone.eta_s "
+                f"(got eta_s={config.eta_s} and backbone.eta_s={params['eta_s']})"
+            )
+    spec = get_spec(backbone)
+    try:
+        return spec.config_cls.model_validate(params)
+    except ValidationError as err:
+        problems = "; ".join(
+            f"{'.'.join(str(part) for part in e['loc']) or 'config'}: {e['msg']}" for e in err.errors()
+        )
+        raise ValueError(f"{name}: invalid backbone parameters for {backbone!r}: {problems}") from None
+
+
+def _builder(name: str, backbone: str) -> Callable[[ModelConfig, DataInfo], CEM]:
+    def build(config: ModelConfig, data: DataInfo) -> CEM:
+        if not isinstance(config, CEMConfig):
+            raise TypeError(f"{name} expects a CEMConfig, got {type(config).__name__}")
+        backbone_config = _backbone_config(name, backbone, config)
+        model = get_spec(backbone).build(backbone_config, data)
+        return CEM(model, config)
+
+    return build
+
+
+def _register(
+    name: str, backbone: str, config_cls: type[CEMConfig], training: TrainingDefaults, what: str
+) -> None:
+    register(
+        ModelSpec(
+            name=name,
+            description=f"CEM ({what}) on {backbone.upper()}; preset 'paper' (default) or 'code'",
+            config_cls=config_cls,
+            build=_builder(name, backbone),
+            training=training,
+        )
+    )
+
+
+_register("cem-rssn-u", "rssn", CEMRSSNUConfig, RSSN_TRAINING, "user-state adjustment")
+_register("cem-rssn-c", "rssn", CEMRSSNCConfig, RSSN_TRAINING, "cost simulator")
+_register("cem-rssn-full", "rssn", CEMRSSNFullConfig, RSSN_TRAINING, "user state and cost simulator")
+_register("cem-dami-c", "dami", CEMDAMICConfig, DAMI_TRAINING, "cost simulator")
