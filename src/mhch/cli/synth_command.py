@@ -1,0 +1,74 @@
+"""`mhch data synth`: stream synthetic dialogues (mhch.data.synth) into mhch JSONL."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from mhch.cli.main import data_app
+from mhch.data.readers.jsonl import write_jsonl
+from mhch.data.schema import Dialogue
+from mhch.data.synth import iter_dialogues
+
+console = Console()
+errors = Console(stderr=True)
+ERROR_EXIT = 2
+
+
+def _counted(dialogues: Iterable[Dialogue], progress: Progress, task: int) -> Iterator[Dialogue]:
+    for dialogue in dialogues:
+        yield dialogue
+        progress.advance(task)
+
+
+@data_app.command("synth")
+def synth(
+    out: Annotated[Path, typer.Option("--out", help="Output JSONL file (written atomically).")],
+    n: Annotated[int, typer.Option("--n", min=0, help="Number of dialogues.")] = 1000,
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="Seed; dialogue i depends only on (seed, i).")
+    ] = 0,
+    start: Annotated[
+        int, typer.Option("--start", min=0, help="Index of the first dialogue (synth_START).")
+    ] = 0,
+) -> None:
+    """Generate synthetic dialogues with a known causal structure, streaming them to a file."""
+    if not out.parent.is_dir():
+        errors.print(
+            f"error: output directory {out.parent} does not exist",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        raise typer.Exit(ERROR_EXIT)
+    if out.is_dir():
+        errors.print(
+            f"error: {out} is a directory, expected a file path",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+        raise typer.Exit(ERROR_EXIT)
+    progress = Progress(
+        TextColumn("synthesising"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=errors,
+        transient=True,
+    )
+    try:
+        with progress:
+            task = progress.add_task("synth", total=n)
+            written = write_jsonl(_counted(iter_dialogues(n, seed, start=start), progress, task), out)
+    except OSError as err:
+        errors.print(f"error: cannot write {out}: {err}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(ERROR_EXIT) from None
+    console.print(
+        f"wrote {written} synthetic dialogues (seed {seed}) to {out}", markup=False, highlight=False
+    )
