@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mhch.models.registry import TrainingDefaults, get_spec
 
@@ -32,6 +32,20 @@ class RunConfig(BaseModel):
     dami_shuffle_bug: bool = False  # dami.md D13: reproduce the original's TF/sentiment mis-pairing
     text: dict[str, Any] = Field(default_factory=dict)  # raw-text options (tokeniser, vocab limits, ...)
     device: str = "cpu"
+
+    @model_validator(mode="after")
+    def _check_ranges(self) -> RunConfig:
+        for name in ("epochs", "batch_size", "max_steps_per_epoch"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        for name in ("lr", "weight_decay"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        return self
 
     def training_defaults(self) -> TrainingDefaults:
         return get_spec(self.model).training

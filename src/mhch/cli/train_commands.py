@@ -1,0 +1,206 @@
+"""`mhch train` and `mhch evaluate`: argument parsing and printing only; the work is in
+:mod:`mhch.training` and :mod:`mhch.evaluation`."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.table import Table
+
+from mhch.cli.main import app
+
+COUNT_KEYS = {"n_dialogues", "n_utterances", "selected_epoch"}
+# Shown first, in the papers' order; every other metric follows alphabetically.
+HEADLINE_KEYS = (
+    "f1",
+    "macro_f1",
+    "macro_f1_dami",
+    "precision",
+    "recall",
+    "accuracy",
+    "gt_1",
+    "gt_2",
+    "gt_3",
+    "ic",
+    "auc",
+    "satisfaction_accuracy",
+    "satisfaction_macro_f1",
+    "sentiment_accuracy",
+    "sentiment_macro_f1",
+)
+EXIT_LIBRARY_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+_err = Console(stderr=True)
+_out = Console()
+
+
+def _fail(message: str) -> typer.Exit:
+    _err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    return typer.Exit(EXIT_LIBRARY_ERROR)
+
+
+def _library_error(err: BaseException) -> typer.Exit:
+    if isinstance(err, ValidationError):
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in err.errors()
+        )
+        return _fail(f"invalid {err.title}: {problems}")
+    if isinstance(err, KeyError) and err.args:
+        return _fail(str(err.args[0]))
+    text = str(err).strip().splitlines()
+    return _fail(" ".join(line.strip() for line in text) or type(err).__name__)
+
+
+LIBRARY_ERRORS = (ValueError, KeyError, OSError, FloatingPointError, NotImplementedError)
+
+
+def parse_params(items: list[str] | None) -> dict[str, Any]:
+    """``key=value`` pairs; values are JSON when they parse as JSON, else plain strings."""
+    params: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--param expects key=value, got {item!r}")
+        try:
+            params[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            params[key] = raw
+    return params
+
+
+def default_out_dir(model: str, data: str, fold: int, seed: int) -> Path:
+    return Path("runs") / f"{model}-{Path(data).stem}-fold{fold}-seed{seed}"
+
+
+def _format_value(key: str, value: Any) -> str:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return str(value)
+    if key in COUNT_KEYS:
+        return str(int(value))
+    if isinstance(value, float) and math.isnan(value):
+        return "n/a"
+    return f"{100.0 * value:.2f}"
+
+
+def metrics_table(metrics: dict[str, Any], title: str) -> Table:
+    table = Table(title=title, show_lines=False)
+    table.add_column("metric")
+    table.add_column("value (%)", justify="right")
+    ordered = [k for k in HEADLINE_KEYS if k in metrics]
+    ordered += sorted(k for k in metrics if k not in HEADLINE_KEYS)
+    for key in ordered:
+        table.add_row(key, _format_value(key, metrics[key]))
+    return table
+
+
+@app.command()
+def train(
+    model: str = typer.Option(
+        ..., "--model", help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...)."
+    ),
+    data: str = typer.Option(..., "--data", help="Registry dataset name, or a .json/.jsonl dialogue file."),
+    data_dir: str | None = typer.Option(
+        None, "--data-dir", help="Where datasets live (else $MHCH_DATA_DIR)."
+    ),
+    fold: int = typer.Option(0, "--fold", help="Test fold of the public-subset protocol."),
+    n_folds: int = typer.Option(5, "--n-folds", help="Number of folds of the public-subset protocol."),
+    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, dropout and the epoch order."),
+    epochs: int | None = typer.Option(
+        None, "--epochs", help="Epochs (default: the model's documented value)."
+    ),
+    batch_size: int | None = typer.Option(None, "--batch-size", help="Dialogues per batch."),
+    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate."),
+    weight_decay: float | None = typer.Option(None, "--weight-decay", help="Coupled L2 (Adam weight_decay)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="At most this many steps per epoch."),
+    threshold: float = typer.Option(0.5, "--threshold", help="Transferable iff p(transferable) > threshold."),
+    param: list[str] | None = typer.Option(
+        None, "--param", help="Model hyperparameter key=value (JSON value), repeatable."
+    ),
+    text: list[str] | None = typer.Option(None, "--text", help="Raw-text option key=value, repeatable."),
+    dami_shuffle_bug: bool = typer.Option(
+        False,
+        "--dami-shuffle-bug",
+        help="Reproduce the original DAMI TF/sentiment mis-pairing (dami.md D13).",
+    ),
+    device: str = typer.Option("cpu", "--device", help="torch device."),
+    out: Path | None = typer.Option(
+        None, "--out", help="Run directory (default runs/MODEL-DATA-foldK-seedS)."
+    ),
+    no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
+) -> None:
+    """Train one model on one split; rerunning the same command resumes an interrupted run."""
+    from mhch.training.config import RunConfig
+    from mhch.training.trainer import train_run
+
+    try:
+        config = RunConfig(
+            model=model,
+            model_params=parse_params(param),
+            data=data,
+            data_dir=data_dir,
+            fold=fold,
+            n_folds=n_folds,
+            seed=seed,
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            weight_decay=weight_decay,
+            max_steps_per_epoch=max_steps,
+            threshold=threshold,
+            dami_shuffle_bug=dami_shuffle_bug,
+            text=parse_params(text),
+            device=device,
+        )
+        run_dir = out if out is not None else default_out_dir(model, data, fold, seed)
+        metrics = train_run(config, run_dir, progress=not no_progress)
+    except KeyboardInterrupt:
+        _err.print("interrupted: run the same command again to resume from the last completed epoch")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    except LIBRARY_ERRORS as err:
+        raise _library_error(err) from None
+    _out.print(metrics_table(metrics, f"test metrics — {run_dir}"))
+
+
+@app.command("evaluate")
+def evaluate_command(
+    run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
+    data: str | None = typer.Option(None, "--data", help="Evaluate on this dataset instead of the run's."),
+    data_dir: str | None = typer.Option(None, "--data-dir", help="Where datasets live."),
+    split: str = typer.Option("test", "--split", help="test, validation or train."),
+    threshold: float | None = typer.Option(
+        None, "--threshold", help="Override the run's decision threshold."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
+    predictions: Path | None = typer.Option(
+        None, "--predictions", help="Also write per-utterance predictions (JSONL) here."
+    ),
+) -> None:
+    """Evaluate a trained run's selected weights on a split part."""
+    from mhch.evaluation.evaluate import metrics_from_predictions, predict, write_predictions
+    from mhch.training.data import split_part_for_run
+    from mhch.training.rundir import load_run
+
+    try:
+        loaded = load_run(run)
+        cut = loaded.threshold if threshold is None else threshold
+        if not 0.0 <= cut <= 1.0:
+            raise ValueError(f"--threshold must be in [0, 1], got {cut}")
+        dialogues = split_part_for_run(loaded.config, loaded.vocab, split, data, data_dir)
+        preds = predict(loaded.model, dialogues, loaded.truncation)
+        metrics = metrics_from_predictions(preds, cut)
+        if predictions is not None:
+            write_predictions(preds, predictions, cut)
+    except LIBRARY_ERRORS as err:
+        raise _library_error(err) from None
+    if as_json:
+        typer.echo(json.dumps(metrics, indent=2))
+    else:
+        _out.print(metrics_table(metrics, f"{split} metrics — {run} (threshold {cut:g})"))

@@ -1,0 +1,178 @@
+"""From a RunConfig to the dialogues of one split and the DataInfo a model is built from.
+
+Raw-text dialogues (no token ids) are tokenised here by ``mhch.text`` with a vocabulary
+built on the training part only; the vocabulary is returned so the run can save it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY, Dialogue
+from mhch.models.registry import DataInfo
+from mhch.training.config import RunConfig
+
+DEFAULT_POS_VOCAB = 52  # DAMI's one-hot width (jieba tag set of clothing's pos2id)
+
+
+@dataclass
+class PreparedData:
+    dataset_name: str
+    dataset_format: str
+    split: Any  # mhch.data.splits.Split (train / validation / test lists, protocol, fold, description)
+    data_info: DataInfo
+    fingerprint: str
+    vocab: Any | None  # mhch.text Vocabulary for raw-text data, else None
+
+    @property
+    def protocol(self) -> str:
+        return str(self.split.protocol)
+
+    @property
+    def description(self) -> str:
+        return str(self.split.description)
+
+
+def _all_dialogues(split: Any) -> list[Dialogue]:
+    return [*split.train, *split.validation, *split.test]
+
+
+def needs_text_preparation(dialogues: list[Dialogue]) -> bool:
+    return any(u.token_ids is None for d in dialogues for u in d.utterances)
+
+
+def _every_utterance_has(dialogues: list[Dialogue], feature: str) -> bool:
+    utterances = [u for d in dialogues for u in d.utterances]
+    return bool(utterances) and all(feature in u.features for u in utterances)
+
+
+def build_data_info(dialogues: list[Dialogue], vocab_size: int, embeddings: np.ndarray | None) -> DataInfo:
+    """DataInfo from what the dialogues actually carry; a feature counts only when every
+    utterance has it, because a batch without it could not be collated with it."""
+    max_token = max((max(u.token_ids) for d in dialogues for u in d.utterances if u.token_ids), default=0)
+    has_pos = _every_utterance_has(dialogues, FEATURE_POS)
+    max_pos = 0
+    if has_pos:
+        max_pos = max(
+            (max(u.features[FEATURE_POS], default=0) for d in dialogues for u in d.utterances), default=0
+        )
+    return DataInfo(
+        vocab_size=max(int(vocab_size), int(max_token) + 1, 2),
+        embeddings=embeddings,
+        pos_vocab_size=max(DEFAULT_POS_VOCAB, int(max_pos) + 1),
+        has_term_frequency=_every_utterance_has(dialogues, FEATURE_TERM_FREQUENCY),
+        has_pos=has_pos,
+        has_sentiment_score=_every_utterance_has(dialogues, FEATURE_SENTIMENT_SCORE),
+        has_satisfaction=any(d.satisfaction is not None for d in dialogues),
+        has_sentiment_labels=any(u.sentiment is not None for d in dialogues for u in d.utterances),
+    )
+
+
+def data_info_to_dict(info: DataInfo) -> dict[str, Any]:
+    """JSON form for meta.json: the embedding matrix is reduced to its shape, enough to
+    rebuild the model before loading trained weights over it."""
+    return {
+        "vocab_size": info.vocab_size,
+        "embeddings_shape": None if info.embeddings is None else list(info.embeddings.shape),
+        "pos_vocab_size": info.pos_vocab_size,
+        "has_term_frequency": info.has_term_frequency,
+        "has_pos": info.has_pos,
+        "has_sentiment_score": info.has_sentiment_score,
+        "has_satisfaction": info.has_satisfaction,
+        "has_sentiment_labels": info.has_sentiment_labels,
+    }
+
+
+def data_info_from_dict(raw: dict[str, Any]) -> DataInfo:
+    shape = raw.get("embeddings_shape")
+    return DataInfo(
+        vocab_size=int(raw["vocab_size"]),
+        embeddings=None if shape is None else np.zeros(tuple(shape), dtype=np.float32),
+        pos_vocab_size=int(raw.get("pos_vocab_size", DEFAULT_POS_VOCAB)),
+        has_term_frequency=bool(raw.get("has_term_frequency", False)),
+        has_pos=bool(raw.get("has_pos", False)),
+        has_sentiment_score=bool(raw.get("has_sentiment_score", False)),
+        has_satisfaction=bool(raw.get("has_satisfaction", False)),
+        has_sentiment_labels=bool(raw.get("has_sentiment_labels", False)),
+    )
+
+
+def _vocab_length(vocab: Any) -> int:
+    try:
+        return len(vocab)
+    except TypeError:
+        return int(getattr(vocab, "size", 0))
+
+
+def prepare_data(config: RunConfig) -> PreparedData:
+    """Load the dataset, split it (fold, n_folds), tokenise raw text if needed."""
+    from mhch.data.registry import load_dataset
+    from mhch.data.splits import make_split
+
+    dataset = load_dataset(config.data, data_dir=config.data_dir)
+    split = make_split(dataset, fold=config.fold, n_folds=config.n_folds)
+    for part in ("train", "validation", "test"):
+        if not getattr(split, part):
+            raise ValueError(f"dataset {dataset.name!r}: the {part} part of the split is empty")
+
+    vocab = None
+    vocab_size = int(dataset.vocab_size)
+    if needs_text_preparation(_all_dialogues(split)):
+        from mhch.text.prepare import prepare_text_split  # only raw-text runs need jieba & co.
+
+        split, vocab = prepare_text_split(split, dict(config.text))
+        vocab_size = max(vocab_size, _vocab_length(vocab))
+
+    if not any(u.label is not None for d in split.train for u in d.utterances):
+        raise ValueError(
+            f"dataset {dataset.name!r} has no handoff labels in its training part; "
+            "mhch train needs transferable/normal labels"
+        )
+    info = build_data_info(_all_dialogues(split), vocab_size, dataset.embeddings)
+    return PreparedData(
+        dataset_name=dataset.name,
+        dataset_format=dataset.format,
+        split=split,
+        data_info=info,
+        fingerprint=dataset.fingerprint,
+        vocab=vocab,
+    )
+
+
+SPLIT_PARTS = ("train", "validation", "test")
+
+
+def split_part_for_run(
+    config: RunConfig,
+    vocab: Any | None,
+    part: str = "test",
+    data: str | None = None,
+    data_dir: str | None = None,
+) -> list[Dialogue]:
+    """One part of the split a run was trained with (or of the same split protocol on
+    another dataset ``data``), tokenised with the run's saved vocabulary where needed."""
+    from mhch.data.registry import load_dataset
+    from mhch.data.splits import make_split
+
+    if part not in SPLIT_PARTS:
+        raise ValueError(f"unknown split part {part!r}; choose one of {', '.join(SPLIT_PARTS)}")
+    dataset = load_dataset(
+        data or config.data, data_dir=data_dir if data_dir is not None else config.data_dir
+    )
+    split = make_split(dataset, fold=config.fold, n_folds=config.n_folds)
+    dialogues = list(getattr(split, part))
+    if not dialogues:
+        raise ValueError(f"dataset {dataset.name!r}: the {part} part of the split is empty")
+    if needs_text_preparation(dialogues):
+        if vocab is None:
+            raise ValueError(
+                f"dataset {dataset.name!r} holds raw text but the run has no vocabulary (vocab.json); "
+                "it was trained on tokenised data"
+            )
+        from mhch.text.prepare import apply_text
+
+        dialogues = apply_text(dialogues, vocab, dict(config.text) or None)
+    return dialogues

@@ -1,0 +1,125 @@
+"""`mhch train` / `mhch evaluate`: a killed run resumes to the identical result; errors are one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+from mhch.training.config import RunConfig
+from mhch.training.trainer import train_run
+
+EPOCHS = 30  # enough epochs that the kill lands well before the end
+
+
+def _train_args(data: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "train", "--model", "logreg", "--data", str(data), "--epochs", str(EPOCHS), "--batch-size", "8",
+        "--lr", "0.5", "--seed", "3", "--out", str(out), "--no-progress", *extra,
+    ]  # fmt: skip
+
+
+def _cli(args: list[str], cwd: Path) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    code = "from mhch.cli.main import main; main()"
+    return subprocess.Popen(
+        [sys.executable, "-c", code, *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _lines(path: Path) -> int:
+    try:
+        return len(path.read_text().splitlines())
+    except FileNotFoundError:
+        return 0
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tiny_jsonl: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "killed"
+    proc = _cli(_train_args(tiny_jsonl, run_dir), tmp_path)
+    deadline = time.monotonic() + 120
+    while _lines(run_dir / "epochs.jsonl") < 1:
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.monotonic() < deadline, "no epoch finished in time"
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (run_dir / "metrics.json").exists(), "the run finished before it could be killed"
+    done = _lines(run_dir / "epochs.jsonl")
+    assert 1 <= done < EPOCHS and (run_dir / "checkpoint.pt").exists()
+
+    # Rerun the same command (in-process: a second interpreter start would only cost time).
+    runner = CliRunner()
+    again = runner.invoke(app, _train_args(tiny_jsonl, run_dir))
+    assert again.exit_code == 0, again.output
+    assert "test metrics" in again.output
+
+    # Uninterrupted reference with the same settings (in-process: same code, same seed).
+    config = RunConfig(model="logreg", data=str(tiny_jsonl), epochs=EPOCHS, batch_size=8, lr=0.5, seed=3)
+    train_run(config, tmp_path / "reference", progress=False)
+
+    resumed_metrics = json.loads((run_dir / "metrics.json").read_text())
+    reference_metrics = json.loads((tmp_path / "reference" / "metrics.json").read_text())
+    assert resumed_metrics == reference_metrics
+    resumed, reference = (
+        load_file(str(run_dir / "best.safetensors")),
+        load_file(str(tmp_path / "reference" / "best.safetensors")),
+    )
+    assert resumed.keys() == reference.keys()
+    assert all(torch.equal(resumed[k], reference[k]) for k in reference)
+    assert [
+        json.loads(line)["epoch"] for line in (run_dir / "epochs.jsonl").read_text().splitlines()
+    ] == list(range(1, EPOCHS + 1))
+
+    # The same directory with another config is refused in one line, exit code 2.
+    refused = runner.invoke(app, _train_args(tiny_jsonl, run_dir, "--param", "use_role=false"))
+    assert refused.exit_code == 2
+    assert "different config" in refused.output and "model_params" in refused.output
+    assert "Traceback" not in refused.output
+
+    # `mhch evaluate` reproduces the stored test metrics and writes predictions.
+    pred_file = tmp_path / "pred.jsonl"
+    result = runner.invoke(app, ["evaluate", str(run_dir), "--json", "--predictions", str(pred_file)])
+    assert result.exit_code == 0, result.output
+    evaluated = json.loads(result.stdout)
+    assert evaluated == {k: v for k, v in resumed_metrics.items() if k in evaluated}
+    rows = [json.loads(line) for line in pred_file.read_text().splitlines()]
+    assert len(rows) == evaluated["n_utterances"]
+    assert {r["decision"] for r in rows} <= {"normal", "transferable"}
+
+    table = runner.invoke(app, ["evaluate", str(run_dir), "--split", "validation"])
+    assert table.exit_code == 0 and "validation metrics" in table.output and "macro_f1" in table.output
+
+
+def test_cli_errors_are_one_clear_line(tiny_jsonl: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    cases = [
+        (["evaluate", str(tmp_path / "nope")], "no such run directory"),
+        (
+            ["train", "--model", "nope", "--data", str(tiny_jsonl), "--out", str(tmp_path / "x")],
+            "unknown model",
+        ),
+        (["train", "--model", "logreg", "--data", str(tmp_path / "missing.jsonl")], "not found"),
+        (["train", "--model", "logreg", "--data", str(tiny_jsonl), "--param", "bogus=1"], "bogus"),
+        (["train", "--model", "logreg", "--data", str(tiny_jsonl), "--param", "novalue"], "key=value"),
+        (["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "0"], "epochs must be >= 1"),
+    ]
+    for args, needle in cases:
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        assert needle in result.output and "Traceback" not in result.output, result.output
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,262 @@
+"""train_run: run directory contents, selection, determinism, resume, refusal, hooks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+from training_helpers import make_dialogues
+
+import mhch.training.trainer as trainer
+from mhch.data.readers.jsonl import write_jsonl
+from mhch.evaluation.evaluate import evaluate
+from mhch.models import registry
+from mhch.models.logreg import LogisticRegression, LogRegConfig
+from mhch.models.registry import ModelSpec, TrainingDefaults
+from mhch.training.config import RunConfig
+from mhch.training.data import split_part_for_run
+from mhch.training.rundir import RunDirError, is_complete, load_run
+from mhch.training.trainer import RunConfigMismatch, selection_value, train_run
+
+
+def _config(data: Path | str, **overrides: object) -> RunConfig:
+    base: dict = {"model": "logreg", "data": str(data), "epochs": 3, "batch_size": 8, "lr": 0.5}
+    base.update(overrides)
+    return RunConfig(**base)
+
+
+def _records(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "epochs.jsonl").read_text().splitlines()]
+
+
+def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run_dir / "best.safetensors"))
+
+
+def test_config_resolution_fills_only_missing_fields() -> None:
+    config = RunConfig(model="logreg", data="x.jsonl", lr=0.5).resolved()
+    assert (config.lr, config.weight_decay, config.epochs, config.batch_size) == (0.5, 1e-5, 20, 32)
+    with pytest.raises(ValueError, match="batch_size must be >= 1"):
+        RunConfig(model="logreg", data="x", batch_size=0)
+    with pytest.raises(ValueError, match="extra"):
+        RunConfig(model="logreg", data="x", epoch=3)  # type: ignore[call-arg]
+
+
+def test_selection_value_sums_joined_keys() -> None:
+    assert selection_value({"a": 0.25, "b": 0.5}, "a+b") == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="'satisfaction_macro_f1' is not among"):
+        selection_value({"macro_f1": 0.3}, "macro_f1+satisfaction_macro_f1")
+
+
+def test_run_directory_selection_and_reload(tiny_jsonl: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    config = _config(tiny_jsonl, epochs=4)
+    metrics = train_run(config, run_dir, progress=False)
+
+    names = {p.name for p in run_dir.iterdir()}
+    assert {
+        "config.json",
+        "meta.json",
+        "epochs.jsonl",
+        "checkpoint.pt",
+        "best.safetensors",
+        "metrics.json",
+    } <= names
+    assert not any(n.endswith(".tmp") for n in names)
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["weight_decay"] == 1e-5 and saved["lr"] == 0.5  # resolved: default filled, override kept
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert meta["protocol"] == "public-subset" and meta["fold"] == 0 and meta["seed"] == 0
+    assert meta["data_info"]["vocab_size"] == 22 and meta["selection_metric"] == "f1"
+    assert meta["torch_version"] == torch.__version__ and meta["code_version"]
+
+    records = _records(run_dir)
+    assert [r["epoch"] for r in records] == [1, 2, 3, 4]
+    # Strict '>' from a start of 0; fall back to the last epoch if nothing beat it.
+    best, selected = 0.0, None
+    for r in records:
+        assert r["selection_value"] == r["validation"]["f1"]
+        if r["selection_value"] > best:
+            best, selected = r["selection_value"], r["epoch"]
+    assert selected is not None  # the signal token is learnable within 4 epochs
+    assert metrics["selected_epoch"] == selected
+    assert metrics["validation_best"] == pytest.approx(best)
+    assert [r["is_best"] for r in records] == [
+        r["selection_value"] > max([0.0] + [q["selection_value"] for q in records if q["epoch"] < r["epoch"]])
+        for r in records
+    ]
+    assert is_complete(run_dir)
+
+    # The stored weights are the selected epoch's: they reproduce its validation metrics,
+    # and the test metrics written at the end.
+    loaded = load_run(run_dir)
+    assert not loaded.model.training and loaded.threshold == 0.5 and loaded.vocab is None
+    validation = split_part_for_run(loaded.config, None, "validation")
+    val_metrics = evaluate(loaded.model, validation, loaded.truncation, loaded.threshold)
+    assert val_metrics == pytest.approx(records[selected - 1]["validation"])
+    test = split_part_for_run(loaded.config, None, "test")
+    test_metrics = evaluate(loaded.model, test, loaded.truncation, loaded.threshold)
+    assert test_metrics == pytest.approx({k: v for k, v in metrics.items() if k in test_metrics})
+
+    # A complete run returns at once, untouched.
+    before = (run_dir / "metrics.json").stat().st_mtime_ns, (run_dir / "epochs.jsonl").read_text()
+    assert train_run(config, run_dir, progress=False) == metrics
+    assert ((run_dir / "metrics.json").stat().st_mtime_ns, (run_dir / "epochs.jsonl").read_text()) == before
+
+    # A different config in the same directory is refused, naming the field.
+    with pytest.raises(RunConfigMismatch, match="lr: saved 0.5, requested 0.1"):
+        train_run(_config(tiny_jsonl, epochs=4, lr=0.1), run_dir, progress=False)
+
+    # A recorded decision threshold overrides the config's.
+    (run_dir / "threshold.json").write_text('{"threshold": 0.3}')
+    assert load_run(run_dir).threshold == 0.3
+    (run_dir / "threshold.json").write_text('{"threshold": 3}')
+    with pytest.raises(RunDirError, match="threshold"):
+        load_run(run_dir)
+
+
+def test_same_seed_same_weights_other_seed_differs(tiny_jsonl: Path, tmp_path: Path) -> None:
+    runs = {}
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        train_run(
+            _config(tiny_jsonl, epochs=2, seed=seed, max_steps_per_epoch=3), tmp_path / name, progress=False
+        )
+        runs[name] = _weights(tmp_path / name)
+    assert runs["a"].keys() == runs["b"].keys()
+    assert all(torch.equal(runs["a"][k], runs["b"][k]) for k in runs["a"])
+    assert any(not torch.equal(runs["a"][k], runs["c"][k]) for k in runs["a"])
+
+
+def test_fallback_to_last_epoch_when_nothing_beats_zero(tiny_jsonl: Path, tmp_path: Path) -> None:
+    # lr 0 keeps every weight at 0: p = 0.5 is never > 0.5, so F1 stays 0 in every epoch.
+    metrics = train_run(_config(tiny_jsonl, lr=0.0), tmp_path / "run", progress=False)
+    records = _records(tmp_path / "run")
+    assert [r["selection_value"] for r in records] == [0.0, 0.0, 0.0]
+    assert [r["is_best"] for r in records] == [False, False, True]
+    assert metrics["selected_epoch"] == 3 and metrics["f1"] == 0.0
+
+
+def test_resume_after_interruption_matches_uninterrupted(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = _config(tiny_jsonl, epochs=4)
+    reference = train_run(config, tmp_path / "full", progress=False)
+
+    calls = {"n": 0}
+    real_evaluate = trainer.evaluate
+
+    def interrupting_evaluate(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 3:  # validation of epoch 3
+            raise KeyboardInterrupt
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "evaluate", interrupting_evaluate)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(config, tmp_path / "resumed", progress=False)
+    assert not is_complete(tmp_path / "resumed")
+    assert [r["epoch"] for r in _records(tmp_path / "resumed")] == [1, 2]
+    # Simulate a kill after the checkpoint but before the epochs.jsonl line: resume rebuilds it.
+    lines = (tmp_path / "resumed" / "epochs.jsonl").read_text().splitlines()
+    (tmp_path / "resumed" / "epochs.jsonl").write_text(lines[0] + "\n")
+    # ... or after the checkpoint but before best.safetensors: resume restores it from the checkpoint.
+    stale = {k: torch.full_like(v, 7.0) for k, v in _weights(tmp_path / "resumed").items()}
+    save_file(stale, str(tmp_path / "resumed" / "best.safetensors"))
+    monkeypatch.setattr(trainer, "evaluate", real_evaluate)
+
+    resumed = train_run(config, tmp_path / "resumed", progress=False)
+    assert resumed == reference
+    full, again = _weights(tmp_path / "full"), _weights(tmp_path / "resumed")
+    assert all(torch.equal(full[k], again[k]) for k in full)
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in _records(tmp_path / "full")]
+    assert [{k: v for k, v in r.items() if k != "seconds"} for r in _records(tmp_path / "resumed")] == strip
+
+
+class _HookedLogReg(LogisticRegression):
+    seen: list[int] = []
+
+    def on_epoch_start(self, epoch: int) -> None:
+        _HookedLogReg.seen.append(epoch)
+
+
+HOOKED_SPEC = ModelSpec(
+    name="test-hooked-logreg",
+    description="logreg recording on_epoch_start calls (tests only)",
+    config_cls=LogRegConfig,
+    build=lambda config, data: _HookedLogReg(data.vocab_size),
+    training=TrainingDefaults(lr=0.05, weight_decay=0.0, epochs=3, batch_size=8, selection_metric="auc"),
+)
+
+
+def test_epoch_start_hook_and_model_defaults(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    registry.get_spec("logreg")  # load the built-in models first
+    monkeypatch.setitem(registry._REGISTRY, HOOKED_SPEC.name, HOOKED_SPEC)  # only for this test
+    _HookedLogReg.seen.clear()
+    config = RunConfig(model="test-hooked-logreg", data=str(tiny_jsonl))
+    metrics = train_run(config, tmp_path / "run", progress=False)
+    assert _HookedLogReg.seen == [1, 2, 3]  # epochs from TrainingDefaults
+    assert json.loads((tmp_path / "run" / "meta.json").read_text())["selection_metric"] == "auc"
+    assert metrics["validation_best"] == max(r["validation"]["auc"] for r in _records(tmp_path / "run"))
+
+
+def test_dami_shuffle_bug_feeds_the_misaligned_epoch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    data = tmp_path / "feat.jsonl"
+    write_jsonl(make_dialogues(30, seed=2, dami_features=True), data)
+    seen: list[list] = []
+    real_iterate = trainer.iterate_batches
+
+    def recording_iterate(dialogues, batch_size, truncation, order=None):  # type: ignore[no-untyped-def]
+        seen.append([dialogues[i] for i in order] if order is not None else list(dialogues))
+        return real_iterate(dialogues, batch_size, truncation, order=order)
+
+    monkeypatch.setattr(trainer, "iterate_batches", recording_iterate)
+    for bug in (False, True):
+        seen.clear()
+        config = _config(data, epochs=1, seed=7, dami_shuffle_bug=bug)
+        train_run(config, tmp_path / f"run-{bug}", progress=False)
+        train = trainer.prepare_data(config.resolved()).split.train
+        order = trainer.epoch_order(len(train), 7, 1)
+        expected = trainer.dami_misaligned_epoch(train, order) if bug else [train[i] for i in order]
+        assert seen[0] == expected
+    # The bug changes features of some dialogues only, never ids or labels.
+    assert expected != [train[i] for i in order]
+    assert [d.id for d in expected] == [train[i].id for i in order]
+
+
+def test_training_split_without_labels_is_refused(tmp_path: Path) -> None:
+    dialogues = make_dialogues(20, seed=4)
+    for d in dialogues:
+        for u in d.utterances:
+            u.label = None
+    write_jsonl(dialogues, tmp_path / "unlabelled.jsonl")
+    with pytest.raises(ValueError, match="no handoff labels"):
+        train_run(_config(tmp_path / "unlabelled.jsonl"), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_real_clothing_run(data_dir: Path, tmp_path: Path) -> None:
+    if not (data_dir / "clothing" / "eval.pkl").exists():
+        pytest.skip("clothing pickles not in the data dir")
+    config = _config("clothing", data_dir=str(data_dir), epochs=1, max_steps_per_epoch=2, batch_size=16)
+    metrics = train_run(config, tmp_path / "run", progress=False)
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    info = meta["data_info"]
+    # clothing ships a 2297 x 200 embedding matrix, TF, POS and the (degenerate) sentiment score.
+    assert info["embeddings_shape"] == [2297, 200] and info["vocab_size"] >= 2297
+    assert info["has_term_frequency"] and info["has_pos"] and info["has_sentiment_score"]
+    assert not info["has_satisfaction"]
+    assert meta["protocol"] == "public-subset"
+    sizes = meta["split_sizes"]
+    assert sizes["train"] + sizes["validation"] + sizes["test"] == 700  # eval + test pooled
+    test = split_part_for_run(
+        RunConfig.model_validate(json.loads((tmp_path / "run" / "config.json").read_text())), None, "test"
+    )
+    assert metrics["n_dialogues"] == sizes["test"] == len(test)
+    # logreg has no truncation, so every utterance of the test part is scored.
+    assert metrics["n_utterances"] == sum(len(d) for d in test)
+    assert 0.0 <= metrics["f1"] <= 1.0 and "satisfaction_accuracy" not in metrics
