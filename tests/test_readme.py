@@ -1,8 +1,9 @@
 """The README's setup and test commands are the ones CI runs."""
 
 import re
+from pathlib import Path
 
-from conftest import REPO
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _ci_command(name: str) -> str:

@@ -41,7 +41,7 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from mhch.data.batching import DAMI_TRUNCATION, Batch
 from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
-from mhch.models.encoders import PackedBiLSTM, init_lstm_tf_style
+from mhch.models.encoders import PackedBiLSTM, dropout_real, init_lstm_tf_style
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
 SENTIMENT_DIM = 1  # one scalar per utterance
@@ -280,7 +280,7 @@ class DAMI(MHCHModel):
 
     def _word_inputs(self, token_ids: torch.Tensor, pos_ids: torch.Tensor) -> torch.Tensor:
         """x_i = [e_i ; PE_i ; POS one-hot_i], [R, L, 2E + pos_dim]."""
-        emb = self.embedding_dropout(self.embedding(token_ids))
+        emb = dropout_real(self.embedding_dropout, self.embedding(token_ids), token_ids != 0)
         # PE is zeroed wherever the (dropped-out) embedding element is exactly 0, as in the original.
         pe = self.positions[: token_ids.shape[1]] * (emb != 0).to(emb.dtype)
         pos = F.one_hot(pos_ids, self.config.pos_dim).to(emb.dtype)

@@ -34,8 +34,17 @@ class PackedBiLSTM(nn.Module):
     [N, 2H] = [h_forward_last ; h_backward_first], both zero for empty rows, matching TF's
     ``bidirectional_dynamic_rnn`` with ``sequence_length``.
 
-    ``separate_direction_inputs``: give each direction its own input-dropout mask, like two
-    TF ``DropoutWrapper`` cells (RSSN D17); otherwise one shared mask.
+    The two directions are separate unidirectional LSTMs (the same parameters as one
+    bidirectional LSTM). ``separate_direction_inputs`` gives each direction its own
+    input-dropout mask, like two TF ``DropoutWrapper`` cells (RSSN D17); otherwise one
+    shared mask.
+
+    How padding is kept out of the computation depends on what is cheapest and exact:
+    - inference (no autograd): packed sequences;
+    - training: rows sorted by length and cut into a few buckets, each run only up to its own
+      longest row. PyTorch's packed LSTM backward on CPU is several times slower than the
+      fused (oneDNN) kernel on such buckets; outputs past a row's length are discarded.
+    Both give the same numbers up to float rounding (tested).
     """
 
     def __init__(
@@ -46,52 +55,81 @@ class PackedBiLSTM(nn.Module):
         output_dropout: float = 0.0,
         separate_direction_inputs: bool = False,
         forget_bias: float = 1.0,
+        buckets: int = 4,
     ) -> None:
         super().__init__()
         self.hidden_size = hidden_size
         self.separate = separate_direction_inputs
+        self.buckets = buckets
         self.input_dropout = nn.Dropout(input_dropout)
         self.output_dropout = nn.Dropout(output_dropout)
-        if self.separate:
-            self.forward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
-            self.backward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
-            init_lstm_tf_style(self.forward_rnn, forget_bias)
-            init_lstm_tf_style(self.backward_rnn, forget_bias)
-        else:
-            self.rnn = nn.LSTM(input_size, hidden_size, batch_first=True, bidirectional=True)
-            init_lstm_tf_style(self.rnn, forget_bias)
+        self.forward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
+        self.backward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
+        init_lstm_tf_style(self.forward_rnn, forget_bias)
+        init_lstm_tf_style(self.backward_rnn, forget_bias)
 
     def forward(
         self, inputs: torch.Tensor, lengths: torch.Tensor, packed: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        n, width, _ = inputs.shape
+        width = inputs.shape[1]
         empty = lengths == 0
         # Packing rejects length 0: run empty rows for one step, then zero them (TF gives zeros).
-        run_lengths = lengths.clamp(min=1).cpu()
-        if self.separate:
-            fw_out, fw_h = self._run(self.forward_rnn, self.input_dropout(inputs), run_lengths, width, packed)
-            bw_in = _reverse_padded(self.input_dropout(inputs), run_lengths)
-            bw_out, bw_h = self._run(self.backward_rnn, bw_in, run_lengths, width, packed)
-            bw_out = _reverse_padded(bw_out, run_lengths)
-            outputs = torch.cat([fw_out, bw_out], dim=-1)
-            final = torch.cat([fw_h, bw_h], dim=-1)
+        run_lengths = lengths.clamp(min=1).to(inputs.device)
+        real = _valid(lengths.to(inputs.device), width, torch.bool)
+        fw_in = dropout_real(self.input_dropout, inputs, real)
+        bw_in = dropout_real(self.input_dropout, inputs, real) if self.separate else fw_in
+        bw_in = _reverse_padded(bw_in, run_lengths)
+        if not packed:
+            run = _run_padded
+        elif self.training and torch.is_grad_enabled():
+            run = _run_bucketed
         else:
-            outputs, final = self._run(self.rnn, self.input_dropout(inputs), run_lengths, width, packed)
+            run = _run_packed
+        kwargs = {"buckets": self.buckets} if run is _run_bucketed else {}
+        fw_out, fw_h = run(self.forward_rnn, fw_in, run_lengths, width, **kwargs)
+        bw_out, bw_h = run(self.backward_rnn, bw_in, run_lengths, width, **kwargs)
+        outputs = torch.cat([fw_out, _reverse_padded(bw_out, run_lengths)], dim=-1)
+        final = torch.cat([fw_h, bw_h], dim=-1)
         keep = (~empty).to(outputs.dtype)
-        outputs = self.output_dropout(outputs) * keep[:, None, None]
+        outputs = dropout_real(self.output_dropout, outputs, real) * keep[:, None, None]
         final = final * keep[:, None]
         return outputs, final
 
-    def _run(
-        self, rnn: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, width: int, packed: bool
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        if packed:
-            seq = pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
-            out_packed, (h, _) = rnn(seq)
-            out, _ = pad_packed_sequence(out_packed, batch_first=True, total_length=width)
-            final = torch.cat([h[0], h[1]], dim=-1) if rnn.bidirectional else h[0]
-            return out, final
-        return _run_padded(rnn, x, lengths.to(x.device), width)
+
+def dropout_real(dropout: nn.Dropout, x: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """Dropout drawn for real token positions only (``real`` [N, L] bool); padding positions
+    come out zero. Drawing masks for padding would be most of the work on these tensors."""
+    if not dropout.training or dropout.p == 0:
+        return x
+    out = torch.zeros_like(x)
+    out[real] = dropout(x[real])
+    return out
+
+
+def bucket_bounds(sorted_lengths: list[int], max_buckets: int, call_cost: int = 4096) -> list[int]:
+    """Split points (exclusive ends) of rows sorted by length into at most ``max_buckets``
+    groups, minimising padded steps (rows x longest row, plus ``call_cost`` per group) by
+    dynamic programming over the distinct lengths."""
+    n = len(sorted_lengths)
+    ends = [i + 1 for i in range(n - 1) if sorted_lengths[i] != sorted_lengths[i + 1]] + [n]
+    inf = float("inf")
+    # best[k][j]: cost of covering rows [0, ends[j]) with k groups
+    best = [[inf] * len(ends) for _ in range(max_buckets + 1)]
+    back = [[-1] * len(ends) for _ in range(max_buckets + 1)]
+    for j, e in enumerate(ends):
+        best[1][j] = e * sorted_lengths[e - 1] + call_cost
+    for k in range(2, max_buckets + 1):
+        for j, e in enumerate(ends):
+            for i in range(j):
+                c = best[k - 1][i] + (e - ends[i]) * sorted_lengths[e - 1] + call_cost
+                if c < best[k][j]:
+                    best[k][j], back[k][j] = c, i
+    k = min(range(1, max_buckets + 1), key=lambda kk: best[kk][-1])
+    cuts, j = [], len(ends) - 1
+    while k >= 1 and j >= 0:
+        cuts.append(ends[j])
+        j, k = back[k][j], k - 1
+    return sorted(cuts)
 
 
 def _reverse_padded(x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
@@ -103,33 +141,54 @@ def _reverse_padded(x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     return x.gather(1, idx[:, :, None].expand_as(x))
 
 
+def _valid(lengths: torch.Tensor, width: int, dtype: torch.dtype) -> torch.Tensor:
+    return (torch.arange(width, device=lengths.device)[None, :] < lengths[:, None]).to(dtype)
+
+
+def _last(outputs: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    idx = (lengths - 1).clamp(min=0)[:, None, None].expand(-1, 1, outputs.shape[-1])
+    return outputs.gather(1, idx).squeeze(1)
+
+
+def _run_packed(
+    rnn: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, width: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    seq = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+    out_packed, (h, _) = rnn(seq)
+    out, _ = pad_packed_sequence(out_packed, batch_first=True, total_length=width)
+    return out, h[0]
+
+
+def _run_bucketed(
+    rnn: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, width: int, buckets: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows sorted by length, cut into at most ``buckets`` groups (:func:`bucket_bounds`),
+    each run up to its own longest row; an LSTM is causal in time, so steps past a row's
+    length change nothing before it, and those outputs are dropped."""
+    order = torch.argsort(lengths, stable=True)
+    out = x.new_zeros(x.shape[0], width, rnn.hidden_size)
+    final = x.new_zeros(x.shape[0], rnn.hidden_size)
+    pieces_out, pieces_final, pieces_idx = [], [], []
+    start = 0
+    for end in bucket_bounds(lengths[order].tolist(), buckets):
+        idx, start = order[start:end], end
+        lens = lengths[idx]
+        w = int(lens.max())
+        o, _ = rnn(x[idx, :w])
+        o = o * _valid(lens, w, o.dtype)[..., None]
+        pieces_out.append(nn.functional.pad(o, (0, 0, 0, width - w)))
+        pieces_final.append(_last(o, lens))
+        pieces_idx.append(idx)
+    idx = torch.cat(pieces_idx)
+    out = out.index_copy(0, idx, torch.cat(pieces_out))
+    final = final.index_copy(0, idx, torch.cat(pieces_final))
+    return out, final
+
+
 def _run_padded(
     rnn: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, width: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The padded way: step the LSTM over every one of the ``width`` slots and mask.
-
-    The forward direction runs over all slots (outputs past the length are discarded); the
-    backward direction must start at each row's last real token, so rows are reversed
-    within their lengths first. Same result as packing, more work.
-    """
-    valid = (torch.arange(width, device=x.device)[None, :] < lengths[:, None]).to(x.dtype)
-    hidden = rnn.hidden_size
-    if not rnn.bidirectional:
-        out, _ = rnn(x)
-        out = out * valid[..., None]
-        last = out.gather(1, (lengths - 1).clamp(min=0)[:, None, None].expand(-1, 1, hidden)).squeeze(1)
-        return out, last
-    # Split the bidirectional LSTM into its two directions, with the same weights.
-    fw = nn.LSTM(rnn.input_size, hidden, batch_first=True).to(x.device)
-    bw = nn.LSTM(rnn.input_size, hidden, batch_first=True).to(x.device)
-    for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
-        getattr(fw, f"{name}_l0").data = getattr(rnn, f"{name}_l0")
-        getattr(bw, f"{name}_l0").data = getattr(rnn, f"{name}_l0_reverse")
-    fw_out, _ = fw(x)
-    fw_out = fw_out * valid[..., None]
-    bw_out, _ = bw(_reverse_padded(x, lengths))
-    bw_out = _reverse_padded(bw_out, lengths) * valid[..., None]
-    last_idx = (lengths - 1).clamp(min=0)[:, None, None].expand(-1, 1, hidden)
-    fw_last = fw_out.gather(1, last_idx).squeeze(1)
-    bw_first = bw_out[:, 0]
-    return torch.cat([fw_out, bw_out], dim=-1), torch.cat([fw_last, bw_first], dim=-1)
+    """The originals' way: step the LSTM over every one of the ``width`` slots and mask."""
+    out, _ = rnn(x)
+    out = out * _valid(lengths, width, out.dtype)[..., None]
+    return out, _last(out, lengths)

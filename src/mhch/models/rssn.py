@@ -42,7 +42,7 @@ from mhch.models.base import (
     masked_softmax,
     satisfaction_nll,
 )
-from mhch.models.encoders import PackedBiLSTM
+from mhch.models.encoders import PackedBiLSTM, dropout_real
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
 FORGET_BIAS = 1.0  # TF LSTMCell / BasicLSTMCell default
@@ -349,7 +349,8 @@ class RSSN(MHCHModel):
 
     def _encode_tokens(self, token_ids: torch.Tensor, lengths: torch.Tensor, padded: bool) -> torch.Tensor:
         """Token rows [N, L] -> [a; s] [N, 4H]; zero-length rows give zero vectors."""
-        embedded = self.embedding_dropout(self.embedding(token_ids))
+        real = torch.arange(token_ids.shape[1], device=token_ids.device)[None, :] < lengths[:, None]
+        embedded = dropout_real(self.embedding_dropout, self.embedding(token_ids), real)
         outputs, final = self.token_encoder(embedded, lengths, packed=not padded)
         attended = self.word_attention(outputs, lengths, self.config.token_slots, padded=padded)
         return torch.cat([attended, final], dim=-1)
