@@ -1,0 +1,235 @@
+"""Load test of `mhch serve` on loopback: many concurrent conversations for a bounded time.
+
+    python benchmarks/load_server.py --run RUN [--conversations 64] [--duration 10]
+    python benchmarks/load_server.py --demo            # trains a tiny logreg run first
+    python benchmarks/load_server.py --url http://127.0.0.1:8000   # a server already running
+
+With --run/--demo the server is started as a separate process (so the load generator does
+not share its interpreter) on a free 127.0.0.1 port and stopped at the end. Each of
+``--conversations`` asyncio workers posts the utterances of one conversation after the
+other (texts from tests/fixtures/raw_dialogues.jsonl, or token ids for id-trained runs),
+deletes it after ``--turns`` utterances and starts a new one. The run stops after
+``--duration`` seconds or ``--max-requests`` requests, whichever comes first, and reports
+throughput, latency percentiles and errors (non-2xx answers and transport failures).
+Only loopback addresses are accepted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from urllib.parse import urlparse
+
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "tests" / "fixtures" / "raw_dialogues.jsonl"
+LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+
+
+def fixture_utterances() -> list[tuple[str, str]]:
+    roles = {"c2b": "customer", "b2c": "agent"}
+    out = []
+    for line in FIXTURE.read_text(encoding="utf-8").splitlines():
+        for turn in json.loads(line)["session"]:
+            out.append((roles[turn["role"]], turn["content"]))
+    return out
+
+
+def id_body(role: str, ids: list[int], required: list[str]) -> dict:
+    """An utterance for id-trained runs, with neutral values for any feature the model needs."""
+    neutral = {"tf": [0.5] * len(ids), "pos": [3] * len(ids), "sentiment_score": 0.5}
+    body: dict = {"role": role, "token_ids": ids}
+    if required:
+        body["features"] = {name: neutral[name] for name in required}
+    return body
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def train_demo_run(directory: Path) -> Path:
+    """A tiny logreg run on the raw-text fixture (a few seconds)."""
+    from mhch.training.config import RunConfig
+    from mhch.training.trainer import train_run
+
+    run_dir = directory / "demo-run"
+    config = RunConfig(model="logreg", data=str(FIXTURE), epochs=2, n_folds=3, text={"min_count": 1})
+    train_run(config, run_dir, progress=False)
+    return run_dir
+
+
+def start_server(run_dir: Path, port: int, max_conversations: int) -> subprocess.Popen[bytes]:
+    command = [
+        sys.executable, "-c", "from mhch.cli.main import app; app()", "serve", str(run_dir),
+        "--host", "127.0.0.1", "--port", str(port), "--max-conversations", str(max_conversations),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+
+
+def wait_until_up(url: str, server: subprocess.Popen[bytes] | None, timeout: float = 120.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server is not None and server.poll() is not None:
+            stderr = server.stderr.read().decode(errors="replace") if server.stderr else ""
+            raise SystemExit(f"server exited with {server.returncode}:\n{stderr[-2000:]}")
+        try:
+            return httpx.get(f"{url}/model", timeout=2).json()
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    raise SystemExit(f"server at {url} did not answer within {timeout:.0f} s")
+
+
+async def drive(
+    url: str,
+    conversations: int,
+    turns: int,
+    duration: float,
+    max_requests: int,
+    raw_text: bool,
+    vocab_size: int,
+    required: list[str],
+) -> tuple[list[float], Counter[str], float]:
+    utterances = fixture_utterances()
+    latencies: list[float] = []
+    errors: Counter[str] = Counter()
+    budget = {"left": max_requests}
+    stop_at = time.monotonic() + duration
+    limits = httpx.Limits(max_connections=conversations, max_keepalive_connections=conversations)
+
+    async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as client:
+        # Untimed warm-up: connections, lazy model resources.
+        for role, text in utterances[:5]:
+            body = {"role": role, "text": text} if raw_text else id_body(role, [1], required)
+            await client.post("/conversations/warm-up/utterances", json=body)
+        await client.delete("/conversations/warm-up")
+
+        async def worker(w: int) -> None:
+            rng = np.random.default_rng(w)
+            generation = 0
+            while True:
+                cid = f"load-{w}-{generation}"
+                for turn in range(turns):
+                    if time.monotonic() >= stop_at or budget["left"] <= 0:
+                        return
+                    budget["left"] -= 1
+                    role, text = utterances[(w * 7 + turn) % len(utterances)]
+                    if raw_text:
+                        body = {"role": role, "text": text}
+                    else:
+                        body = id_body(role, rng.integers(1, vocab_size, 12).tolist(), required)
+                    start = time.perf_counter()
+                    try:
+                        r = await client.post(f"/conversations/{cid}/utterances", json=body)
+                        if r.status_code != 200:
+                            errors[f"HTTP {r.status_code}"] += 1
+                    except httpx.HTTPError as err:
+                        errors[type(err).__name__] += 1
+                    latencies.append(time.perf_counter() - start)
+                try:
+                    await client.delete(f"/conversations/{cid}")
+                except httpx.HTTPError as err:
+                    errors[f"delete {type(err).__name__}"] += 1
+                generation += 1
+
+        began = time.perf_counter()
+        await asyncio.gather(*(worker(w) for w in range(conversations)))
+        elapsed = time.perf_counter() - began
+    return latencies, errors, elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", type=Path, help="run directory to serve")
+    source.add_argument(
+        "--demo", action="store_true", help="train a tiny logreg run on the fixture and serve it"
+    )
+    source.add_argument("--url", help="an already running server (loopback only)")
+    parser.add_argument("--conversations", type=int, default=64, help="concurrent conversations")
+    parser.add_argument(
+        "--turns", type=int, default=20, help="utterances per conversation before it is deleted"
+    )
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds to run at most")
+    parser.add_argument("--max-requests", type=int, default=20000, help="requests to send at most")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = parser.parse_args()
+    if args.conversations < 1 or args.turns < 1 or args.duration <= 0 or args.max_requests < 1:
+        parser.error("--conversations, --turns, --max-requests must be >= 1 and --duration > 0")
+
+    server = None
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.url:
+            url = args.url.rstrip("/")
+            if urlparse(url).hostname not in LOOPBACK:
+                parser.error("--url must point at a loopback address (127.0.0.1, localhost, ::1)")
+        else:
+            run_dir = train_demo_run(Path(tmp)) if args.demo else args.run
+            port = free_port()
+            url = f"http://127.0.0.1:{port}"
+            server = start_server(run_dir, port, max_conversations=max(10000, args.conversations))
+        try:
+            info = wait_until_up(url, server)
+            latencies, errors, elapsed = asyncio.run(
+                drive(url, args.conversations, args.turns, args.duration, args.max_requests,
+                      bool(info.get("raw_text")), int(info.get("vocab_size", 2)),
+                      list(info.get("required_features", [])))
+            )  # fmt: skip
+            health = httpx.get(f"{url}/health", timeout=5).json()
+        finally:
+            if server is not None:
+                server.terminate()
+                try:
+                    server.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    server.kill()
+
+    ms = np.array(latencies) * 1000.0
+    report = {
+        "url": url,
+        "model": info.get("model"),
+        "conversations": args.conversations,
+        "requests": len(latencies),
+        "seconds": round(elapsed, 3),
+        "throughput_rps": round(len(latencies) / elapsed, 1) if elapsed > 0 else 0.0,
+        "latency_ms": {
+            "p50": round(float(np.percentile(ms, 50)), 2) if ms.size else None,
+            "p90": round(float(np.percentile(ms, 90)), 2) if ms.size else None,
+            "p99": round(float(np.percentile(ms, 99)), 2) if ms.size else None,
+            "max": round(float(ms.max()), 2) if ms.size else None,
+        },
+        "errors": sum(errors.values()),
+        "errors_by_kind": dict(errors),
+        "server_after": health,
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    lat = report["latency_ms"]
+    print(f"{report['requests']} requests from {args.conversations} concurrent conversations "
+          f"in {report['seconds']} s against {url} ({report['model']})")  # fmt: skip
+    print(f"throughput {report['throughput_rps']} req/s; latency p50 {lat['p50']} ms, p90 {lat['p90']} ms, "
+          f"p99 {lat['p99']} ms, max {lat['max']} ms")  # fmt: skip
+    kinds = report["errors_by_kind"] or ""
+    print(f"errors {report['errors']} {kinds}; server now holds {health['conversations']} conversations "
+          f"({health['evicted']} evicted, {health['expired']} expired)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Per-utterance latency of the streaming HandoffPredictor against re-encoding the dialogue.
+
+    python benchmarks/stream_latency.py --run RUN [--conversations 20] [--length 30]
+    python benchmarks/stream_latency.py --demo     # trains a tiny causal DAMI on the fixture first
+
+For each conversation (utterances cycled from tests/fixtures/raw_dialogues.jsonl, or random
+token ids for id-trained runs) and each position t it times, in eval mode on CPU:
+  stream     collate the new utterance + model.stream_step (the predictor's model work)
+  re-encode  collate utterances 1..t + a full forward pass (what a service without
+             streaming state would do for the same decision; text preparation not counted)
+  end-to-end HandoffPredictor.add_utterance (text preparation, locking, bookkeeping included)
+and checks that the streamed probability equals the re-encoded one. It prints medians per
+position bucket (streaming should stay flat while re-encoding grows with t) and overall
+p50 / p99.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mhch.data.batching import collate
+from mhch.data.schema import Dialogue, Role
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "tests" / "fixtures" / "raw_dialogues.jsonl"
+
+
+def train_demo_run(directory: Path) -> Path:
+    from mhch.training.config import RunConfig
+    from mhch.training.trainer import train_run
+
+    run_dir = directory / "demo-dami"
+    config = RunConfig(
+        model="dami",
+        data=str(FIXTURE),
+        epochs=1,
+        n_folds=3,
+        text={"min_count": 1},
+        model_params={"embedding_dim": 32, "rnn_dim": 32, "dense_dim": 32, "mode": "causal"},
+    )
+    train_run(config, run_dir, progress=False)
+    return run_dir
+
+
+def fixture_turns() -> list[tuple[Role, str]]:
+    roles = {"c2b": Role.CUSTOMER, "b2c": Role.AGENT}
+    return [
+        (roles[t["role"]], t["content"])
+        for line in FIXTURE.read_text(encoding="utf-8").splitlines()
+        for t in json.loads(line)["session"]
+    ]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", type=Path, help="run directory of a causal model")
+    source.add_argument("--demo", action="store_true", help="train a tiny causal DAMI on the fixture first")
+    parser.add_argument("--conversations", type=int, default=20)
+    parser.add_argument(
+        "--length", type=int, default=30, help="utterances per conversation (capped by the model)"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from mhch.serving.predictor import HandoffPredictor
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = train_demo_run(Path(tmp)) if args.demo else args.run
+        predictor = HandoffPredictor(run_dir)
+    predictor.warm_up()
+    model, truncation = predictor.model, predictor.truncation
+    length = min(args.length, predictor.max_utterances)
+    turns = fixture_turns()
+    rng = np.random.default_rng(0)
+    required = predictor.describe()["required_features"]
+
+    def next_utterance(c: int, t: int) -> dict:
+        role, text = turns[(c * 11 + t) % len(turns)]
+        if predictor.vocab is not None:
+            return {"role": role, "text": text}
+        ids = rng.integers(1, predictor.vocab_size, 10).tolist()
+        neutral = {"tf": [0.5] * len(ids), "pos": [3] * len(ids), "sentiment_score": 0.5}
+        features = {name: neutral[name] for name in required}
+        return {"role": role, "token_ids": ids, "features": features}
+
+    stream = np.zeros((args.conversations, length))
+    reencode = np.zeros((args.conversations, length))
+    end_to_end = np.zeros((args.conversations, length))
+    max_diff = 0.0
+    with torch.no_grad():
+        for c in range(args.conversations):
+            state = model.init_stream()
+            prefix = []
+            for t in range(length):
+                item = next_utterance(c, t)
+                utterance = predictor.make_utterance(item["role"], item.get("text"), item.get("token_ids"),
+                                                     item.get("features"))  # fmt: skip
+                prefix.append(utterance)
+
+                start = time.perf_counter()
+                output, state = model.stream_step(state, collate([Dialogue("s", [utterance])], truncation))
+                stream[c, t] = time.perf_counter() - start
+
+                start = time.perf_counter()
+                full = model(collate([Dialogue("r", list(prefix))], truncation))
+                reencode[c, t] = time.perf_counter() - start
+                diff = abs(float(output.transfer_probability[0, 0]) - float(full.transfer_probability[0, t]))
+                max_diff = max(max_diff, diff)
+
+                start = time.perf_counter()
+                predictor.add_utterance(f"bench-{c}", item["role"], item.get("text"), item.get("token_ids"),
+                                        item.get("features"))  # fmt: skip
+                end_to_end[c, t] = time.perf_counter() - start
+
+    ms = 1000.0
+    buckets = [(lo, min(lo + 5, length)) for lo in range(0, length, 5)]
+    report = {
+        "model": predictor.model_name,
+        "mode": predictor.mode,
+        "conversations": args.conversations,
+        "length": length,
+        "threads": args.threads,
+        "max_abs_diff_stream_vs_reencode": max_diff,
+        "by_position_median_ms": [
+            {
+                "positions": f"{lo + 1}-{hi}",
+                "stream": round(float(np.median(stream[:, lo:hi])) * ms, 3),
+                "reencode": round(float(np.median(reencode[:, lo:hi])) * ms, 3),
+                "end_to_end": round(float(np.median(end_to_end[:, lo:hi])) * ms, 3),
+            }
+            for lo, hi in buckets
+        ],
+        "overall_ms": {
+            name: {
+                "p50": round(float(np.percentile(values, 50)) * ms, 3),
+                "p99": round(float(np.percentile(values, 99)) * ms, 3),
+            }
+            for name, values in (("stream", stream), ("reencode", reencode), ("end_to_end", end_to_end))
+        },
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"{report['model']} ({report['mode']}), {args.conversations} conversations x {length} utterances, "
+          f"{args.threads} thread(s); max |stream - re-encode| = {max_diff:.2e}")  # fmt: skip
+    print(f"{'positions':>10} {'stream ms':>10} {'re-encode ms':>13} {'end-to-end ms':>14}")
+    for row in report["by_position_median_ms"]:
+        cells = f"{row['stream']:>10.3f} {row['reencode']:>13.3f} {row['end_to_end']:>14.3f}"
+        print(f"{row['positions']:>10} {cells}")
+    for name, stats in report["overall_ms"].items():
+        print(f"{name:>10}: p50 {stats['p50']:.3f} ms, p99 {stats['p99']:.3f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""`mhch serve`, `mhch predict` and `mhch threshold`: argument parsing and printing only;
+the work is in :mod:`mhch.serving`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from mhch.cli.main import app
+
+EXIT_LIBRARY_ERROR = 2
+LIBRARY_ERRORS = (ValueError, KeyError, OSError, NotImplementedError)
+
+_err = Console(stderr=True)
+_out = Console()
+
+
+def _fail(err: BaseException) -> typer.Exit:
+    message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    message = " ".join(line.strip() for line in message.strip().splitlines()) or type(err).__name__
+    _err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    return typer.Exit(EXIT_LIBRARY_ERROR)
+
+
+def _check_threshold(threshold: float | None) -> None:
+    if threshold is not None and not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"--threshold must be in [0, 1], got {threshold}")
+
+
+@app.command("serve")
+def serve(
+    run: Path = typer.Argument(..., help="Run directory of a causal model (written by `mhch train`)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
+    port: int = typer.Option(8000, "--port", help="TCP port."),
+    threshold: float | None = typer.Option(None, "--threshold", help="Override the run's threshold."),
+    max_conversations: int = typer.Option(10000, "--max-conversations", help="Live conversations kept."),
+    idle_seconds: float = typer.Option(3600.0, "--idle-seconds", help="Drop a conversation idle this long."),
+    max_utterances: int | None = typer.Option(
+        None, "--max-utterances", help="Utterances per conversation (default: the model's limit, else 1000)."
+    ),
+    max_text_chars: int = typer.Option(2000, "--max-text-chars", help="Longest utterance text accepted."),
+    max_score_utterances: int = typer.Option(500, "--max-score-utterances", help="Utterances per /score."),
+) -> None:
+    """Serve live handoff decisions over HTTP (FastAPI + uvicorn); OpenAPI at /openapi.json."""
+    import uvicorn
+
+    from mhch.serving.app import ServiceLimits, create_app
+    from mhch.serving.predictor import HandoffPredictor
+
+    try:
+        _check_threshold(threshold)
+        predictor = HandoffPredictor(
+            run,
+            threshold=threshold,
+            max_conversations=max_conversations,
+            idle_seconds=idle_seconds,
+            max_utterances=max_utterances,
+        )
+        limits = ServiceLimits(max_text_chars=max_text_chars, max_score_utterances=max_score_utterances)
+        predictor.warm_up()
+    except LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    _err.print(
+        f"serving {predictor.model_name} from {run} on http://{host}:{port} "
+        f"(threshold {predictor.threshold:.4g})",
+        highlight=False,
+    )
+    uvicorn.run(create_app(predictor, limits), host=host, port=port, log_level="info")
+
+
+@app.command("predict")
+def predict(
+    run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
+    input_file: Path = typer.Argument(..., help="Dialogues: raw RSSN-schema JSON/JSONL or mhch JSONL."),
+    out: Path | None = typer.Option(
+        None, "--out", help="Output JSONL (default: INPUT.predictions.jsonl next to the input)."
+    ),
+    threshold: float | None = typer.Option(None, "--threshold", help="Override the run's threshold."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Dialogues per batch."),
+) -> None:
+    """Write per-utterance transfer probabilities, decisions and (CEM models) user state."""
+    from mhch.serving.predictor import predict_file
+
+    target = out if out is not None else input_file.with_name(f"{input_file.stem}.predictions.jsonl")
+    try:
+        _check_threshold(threshold)
+        if batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+        rows, scored = predict_file(run, input_file, target, threshold=threshold, batch_size=batch_size)
+    except LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    note = "" if scored == rows else f" ({rows - scored} past the model's utterance limit left unscored)"
+    _out.print(f"wrote {rows} utterance rows to {target}{note}", highlight=False)
+
+
+@app.command("threshold")
+def threshold_command(
+    run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
+    target: str = typer.Option(
+        ..., "--target", help="f1, max_ic=V (invalid cost <= V) or min_recall=V, on the validation split."
+    ),
+    data_dir: str | None = typer.Option(None, "--data-dir", help="Where datasets live."),
+) -> None:
+    """Choose the decision threshold on validation data and record it in RUN/threshold.json."""
+    from mhch.serving.threshold import calibrate_run, parse_target
+
+    try:
+        name, value = parse_target(target)
+        choice = calibrate_run(run, name, value, data_dir=data_dir)
+    except LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    m = choice.metrics
+    _out.print(
+        f"threshold {choice.threshold:.6g} for {target} on {choice.n_utterances} validation utterances: "
+        f"F1 {m['f1']:.4f}, precision {m['precision']:.4f}, recall {m['recall']:.4f}, IC {m['ic']:.4f}; "
+        f"recorded in {run / 'threshold.json'}",
+        highlight=False,
+    )

@@ -1,0 +1,79 @@
+"""Request and response bodies of the HTTP service (pydantic; they make /openapi.json).
+
+Sizes that are configurable per server (text length, number of utterances) are checked
+by the app against its ``ServiceLimits`` and answered with 413, not fixed here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+RoleName = Literal["customer", "agent"]
+CONVERSATION_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
+
+
+class UtteranceIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    role: RoleName
+    text: str | None = Field(default=None, description="raw text (runs trained on raw text)")
+    token_ids: list[int] | None = Field(default=None, description="token ids (runs trained on ids)")
+    features: dict[str, Any] | None = Field(
+        default=None, description="per-token tf / pos lists and sentiment_score, for id runs that need them"
+    )
+
+    @model_validator(mode="after")
+    def _needs_content(self) -> UtteranceIn:
+        if self.text is None and self.token_ids is None:
+            raise ValueError("give 'text' or 'token_ids'")
+        return self
+
+
+class DecisionOut(BaseModel):
+    index: int
+    role: RoleName
+    transfer_probability: float
+    transfer: bool
+    threshold: float
+    user_state: list[float] | None
+
+
+class UtteranceDecisionOut(DecisionOut):
+    conversation_id: str
+
+
+class ConversationOut(BaseModel):
+    conversation_id: str
+    utterances: int
+    idle_seconds: float
+    decisions: list[DecisionOut]
+
+
+class DeletedOut(BaseModel):
+    conversation_id: str
+    deleted: bool
+
+
+class ScoreIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    utterances: list[UtteranceIn] = Field(min_length=1)
+
+
+class ScoreOut(BaseModel):
+    decisions: list[DecisionOut]
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+    conversations: int
+    max_conversations: int
+    evicted: int
+    expired: int
+    utterances_scored: int
+
+
+class ErrorOut(BaseModel):
+    detail: str

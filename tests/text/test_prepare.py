@@ -1,0 +1,123 @@
+"""Preparing a raw-text split: vocabulary from train only, ids, sentiment, DAMI features;
+the prediction-time path gives the same input as the training-time one."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from mhch.data.batching import collate
+from mhch.data.registry import load_dataset
+from mhch.data.schema import Dialogue, Role, Sentiment, Utterance
+from mhch.data.splits import Split, make_split
+from mhch.text import Vocabulary, apply_text, prepare_text_split, prepare_utterance
+from mhch.text.features import pos_ids
+from mhch.text.sentiment import snownlp_probability
+from mhch.text.tokenize import tokenize, tokenize_with_pos
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "raw_dialogues.jsonl"
+
+
+@pytest.fixture(scope="module")
+def raw_split() -> Split:
+    return make_split(load_dataset(FIXTURE), fold=0, n_folds=3)
+
+
+@pytest.fixture(scope="module")
+def prepared(raw_split: Split) -> tuple[Split, Vocabulary]:
+    return prepare_text_split(raw_split, {})
+
+
+def test_fixture_has_chinese_and_english_text(raw_split: Split) -> None:
+    texts = [u.text or "" for part in (raw_split.train, raw_split.test) for d in part for u in d.utterances]
+    assert any("转人工" in t for t in texts) or any("发货" in t for t in texts)
+    assert any("order" in t.lower() for t in texts)
+    assert all(u.token_ids is None for d in raw_split.train for u in d.utterances)
+
+
+def test_vocabulary_comes_from_the_training_part_only(
+    raw_split: Split, prepared: tuple[Split, Vocabulary]
+) -> None:
+    _, vocab = prepared
+    train_counts = Counter(t for d in raw_split.train for u in d.utterances for t in tokenize(u.text or ""))
+    expected = sorted((t for t, c in train_counts.items() if c >= 2), key=lambda t: (-train_counts[t], t))
+    assert vocab.tokens == ["<pad>", "<unk>", *expected]
+    test_only = {t for d in raw_split.test for u in d.utterances for t in tokenize(u.text or "")} - set(
+        train_counts
+    )
+    assert test_only, "the fixture split should have test-only tokens"
+    assert all(vocab.token_id(t) == 1 for t in test_only)
+
+
+def test_every_utterance_gets_ids_and_aligned_features(
+    raw_split: Split, prepared: tuple[Split, Vocabulary]
+) -> None:
+    split, vocab = prepared
+    assert vocab.term_frequency is not None
+    for raw_part, part in ((raw_split.train, split.train), (raw_split.test, split.test)):
+        for raw_d, d in zip(raw_part, part, strict=True):
+            for raw_u, u in zip(raw_d.utterances, d.utterances, strict=True):
+                tokens, tags = tokenize_with_pos(raw_u.text or "")
+                assert u.token_ids == vocab.encode(tokens)
+                assert u.features["tf"] == vocab.term_frequency.scaled(tokens)
+                assert u.features["pos"] == pos_ids(tags)
+                assert u.features["sentiment_score"] == snownlp_probability(raw_u.text or "")
+                assert u.sentiment == raw_u.sentiment  # labels win over SnowNLP
+                assert all(0.0 < v <= 1.0 for v in u.features["tf"])
+    # The input split is left untouched.
+    assert all(u.token_ids is None for d in raw_split.train for u in d.utterances)
+    batch = collate(split.train[:3])
+    assert batch.term_frequency is not None and batch.pos_ids is not None
+    assert batch.sentiment_score is not None
+
+
+def test_prediction_path_matches_training_path(raw_split: Split, prepared: tuple[Split, Vocabulary]) -> None:
+    split, vocab = prepared
+    again = apply_text(raw_split.test, vocab)
+    assert again == split.test
+    first = raw_split.test[0].utterances[1]
+    assert prepare_utterance(first, vocab) == split.test[0].utterances[1]
+
+
+def test_missing_sentiment_comes_from_snownlp_with_thresholds() -> None:
+    dialogue = Dialogue(
+        "d",
+        [
+            Utterance(Role.CUSTOMER, text="质量太差了，差评"),
+            Utterance(Role.AGENT, text="非常喜欢，质量很好"),
+            Utterance(Role.CUSTOMER, text="terrible service"),
+            Utterance(Role.CUSTOMER, text="质量太差了", sentiment=Sentiment.POSITIVE),
+        ],
+    )
+    split = Split([dialogue], [dialogue], [dialogue], "public-subset", 0, 5, "test")
+    out, _ = prepare_text_split(split, {"min_count": 1})
+    got = [u.sentiment for u in out.train[0].utterances]
+    assert got == [Sentiment.NEGATIVE, Sentiment.POSITIVE, Sentiment.NEUTRAL, Sentiment.POSITIVE]
+    # Moving the negative threshold below SnowNLP's 0.005 makes the first one neutral.
+    strict, _ = prepare_text_split(split, {"min_count": 1, "sentiment_negative_below": 0.001})
+    assert strict.train[0].utterances[0].sentiment is Sentiment.NEUTRAL
+
+
+def test_options_without_features_and_with_forced_language() -> None:
+    dialogue = Dialogue("d", [Utterance(Role.CUSTOMER, text="我要转人工", sentiment=Sentiment.NEGATIVE)] * 2)
+    split = Split([dialogue], [], [], "public-subset", 0, 5, "test")
+    out, vocab = prepare_text_split(split, {"features": [], "language": "en"})
+    u = out.train[0].utterances[0]
+    assert u.features == {}
+    assert vocab.tokens[2:] == ["我要转人工"]
+    assert vocab.term_frequency is None
+    assert Vocabulary.from_dict(vocab.to_dict()).text_options["language"] == "en"
+
+
+def test_bad_input_is_reported_clearly() -> None:
+    bad = Dialogue("broken-7", [Utterance(Role.CUSTOMER, text="hi"), Utterance(Role.AGENT)])
+    split = Split([bad], [], [], "public-subset", 0, 5, "test")
+    with pytest.raises(ValueError, match=r"dialogue 'broken-7', utterance 1: neither text nor token ids"):
+        prepare_text_split(split, {})
+    good = Dialogue("ok", [Utterance(Role.CUSTOMER, text="hi")])
+    with pytest.raises(ValueError, match=r"invalid text options: min_count"):
+        prepare_text_split(Split([good], [], [], "public-subset", 0, 5, "t"), {"min_count": 0})
+    with pytest.raises(ValueError, match=r"invalid text options: tokenizer"):
+        prepare_text_split(Split([good], [], [], "public-subset", 0, 5, "t"), {"tokenizer": "x"})
