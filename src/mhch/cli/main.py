@@ -40,3 +40,7 @@ def _root() -> None:
 
 def main() -> None:  # pragma: no cover
     app()
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m mhch.cli.main`
+    main()
