@@ -1,0 +1,217 @@
+"""`mhch reproduce` and `mhch report`: argument parsing and printing only; the work is in
+:mod:`mhch.experiments`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from mhch.cli.main import app
+
+EXIT_RUNS_FAILED = 1
+EXIT_LIBRARY_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+_err = Console(stderr=True, soft_wrap=True)
+_out = Console(soft_wrap=True)
+
+
+def _fail(message: str) -> typer.Exit:
+    _err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    return typer.Exit(EXIT_LIBRARY_ERROR)
+
+
+def _split(values: list[str] | None) -> list[str] | None:
+    """Accept both repeated options and comma-separated lists: --seeds 0,1 --seeds 2."""
+    if not values:
+        return None
+    return [part.strip() for value in values for part in value.split(",") if part.strip()]
+
+
+def _ints(values: list[str] | None, option: str) -> list[int] | None:
+    items = _split(values)
+    if items is None:
+        return None
+    try:
+        return [int(v) for v in items]
+    except ValueError:
+        raise _fail(f"{option} takes integers, got {', '.join(items)}") from None
+
+
+def _duration(seconds: float) -> str:
+    from mhch.experiments.progress import format_duration
+
+    return format_duration(seconds)
+
+
+@app.command()
+def reproduce(
+    profile: str = typer.Option("quick", "--profile", help="Shipped grid: quick (minutes) or paper (days)."),
+    grid: Path | None = typer.Option(None, "--grid", help="Your own grid TOML file (overrides --profile)."),
+    data: list[str] | None = typer.Option(None, "--data", help="Datasets to use instead of the grid's."),
+    models: list[str] | None = typer.Option(None, "--models", help="Models to use instead of the grid's."),
+    folds: list[str] | None = typer.Option(None, "--folds", help="Folds instead of the grid's, e.g. 0,1,2."),
+    seeds: list[str] | None = typer.Option(None, "--seeds", help="Seeds instead of the grid's, e.g. 0,1."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Parallel runs (default: number of cores)."),
+    out: Path | None = typer.Option(None, "--out", help="Output directory (default: results/<grid name>)."),
+    data_dir: str | None = typer.Option(
+        None, "--data-dir", help="Where datasets live (else $MHCH_DATA_DIR)."
+    ),
+    executor: str = typer.Option("local", "--executor", help="local (worker processes) or ray."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster address (with --executor ray)."),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Print the grid and its estimated cost; train nothing."
+    ),
+    calibrate: bool = typer.Option(
+        True,
+        "--calibrate/--no-calibrate",
+        help="Dry run: time a few real steps per model (else a rough table).",
+    ),
+) -> None:
+    """Train a grid of model x dataset x fold x seed runs in parallel, then write the report.
+
+    Runs whose directory is already complete are skipped, so an interrupted grid resumes
+    where it stopped. The report is rebuilt from every run directory under OUT/runs/.
+    """
+    from mhch.experiments.executors import default_jobs, make_executor
+    from mhch.experiments.grid import load_grid, load_profile
+    from mhch.experiments.runner import plan_grid
+    from mhch.experiments.runner import reproduce as run_grid
+
+    try:
+        spec = load_grid(grid) if grid is not None else load_profile(profile)
+        spec = spec.narrowed(
+            datasets=_split(data),
+            models=_split(models),
+            folds=_ints(folds, "--folds"),
+            seeds=_ints(seeds, "--seeds"),
+        )
+        # Absolute paths: workers (and Ray nodes) must find the same directories, and a resumed
+        # run's saved config must match however the path was spelled the first time.
+        out_dir = (out if out is not None else Path("results") / spec.name).expanduser().resolve()
+        if data_dir is not None:
+            data_dir = str(Path(data_dir).expanduser().resolve())
+        n_jobs = jobs or default_jobs()
+        plan = plan_grid(spec, out_dir, data_dir=data_dir)
+        for note in plan.expansion.notes:
+            _err.print(f"note: {escape(note)}", highlight=False)
+        if dry_run:
+            _dry_run(plan, n_jobs, out_dir, calibrate)
+            return
+        runner = make_executor(executor, jobs=n_jobs, address=address)
+        result = run_grid(plan, out_dir, runner, console=_err)
+    except typer.Exit:
+        raise
+    except KeyboardInterrupt:
+        _err.print("interrupted: complete runs are kept; run the same command again to resume")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    except (ValueError, KeyError, OSError, RuntimeError) as err:
+        raise _fail(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)) from None
+
+    ran = len(result.results)
+    _out.print(
+        f"{len(plan.runs)} runs: {len(plan.complete)} were already complete, {ran} ran here, "
+        f"{len(result.failed)} failed",
+        highlight=False,
+    )
+    for failed in result.failed:
+        _err.print(f"[red]failed[/red] {failed.job.run_dir}: {escape(failed.error or '')}", highlight=False)
+    built = result.report
+    if built is not None:
+        _out.print(f"report: {built.path} ({built.n_runs} runs, {len(built.figures)} figures)")
+    if result.failed:
+        raise typer.Exit(EXIT_RUNS_FAILED)
+
+
+def _setting_of(run_name: str) -> str:
+    """The hash suffix of a run directory name (see mhch.experiments.grid.run_name), or "-"."""
+    tail = run_name.rsplit("-", 1)[-1]
+    return tail if len(tail) == 8 and not tail.startswith("seed") else "-"
+
+
+def _dry_run(plan, jobs: int, out_dir: Path, calibrate: bool) -> None:
+    """The grid, one row per model x dataset x params (folds and seeds counted), and its cost."""
+    from mhch.experiments.estimate import estimate_grid
+    from mhch.experiments.grid import identity
+
+    estimate = None
+    if plan.todo:
+        if calibrate:
+            _err.print("calibrating: timing a few training steps per model setting ...")
+        estimate = estimate_grid([p.run for p in plan.todo], jobs, calibrated=calibrate)
+    by_name = {e.run.name: e for e in estimate.runs} if estimate else {}
+
+    rows: dict[tuple, dict] = {}
+    legend: dict[str, str] = {}
+    for p in plan.runs:
+        c = p.run.config
+        setting = _setting_of(p.run.name)
+        eta_c = c.model_params.get("eta_c")
+        key = (c.model, c.data, "-" if eta_c is None else f"{eta_c:g}", setting)
+        if setting != "-":
+            legend[setting] = json.dumps(identity(c), sort_keys=True)
+        row = rows.setdefault(key, {"runs": 0, "complete": 0, "folds": set(), "seeds": set(), "est": []})
+        row["runs"] += 1
+        row["complete"] += p.status == "complete"
+        row["folds"].add(c.fold)
+        row["seeds"].add(c.seed)
+        if p.run.name in by_name:
+            row["est"].append(by_name[p.run.name])
+    table = Table(title=f"grid {escape(str(out_dir))}: {len(plan.runs)} runs")
+    for column in (
+        "model",
+        "data",
+        "eta_c",
+        "setting",
+        "folds x seeds",
+        "complete",
+        "epochs x steps",
+        "per run",
+    ):
+        table.add_column(column)
+    for (model, data, eta_c, setting), row in rows.items():
+        est = row["est"]
+        table.add_row(
+            model,
+            escape(data),
+            eta_c,
+            setting,
+            f"{len(row['folds'])} x {len(row['seeds'])}",
+            f"{row['complete']}/{row['runs']}",
+            f"{est[0].epochs} x {est[0].steps_per_epoch}" if est else "–",
+            _duration(sum(e.seconds for e in est) / len(est)) if est else "–",
+        )
+    _out.print(table)
+    for setting, text in legend.items():
+        _out.print(f"setting {setting}: {escape(text)}", highlight=False, soft_wrap=True)
+    if estimate is None:
+        _out.print(f"every run is already complete: `mhch report {out_dir}` rebuilds the report")
+        return
+    _out.print(
+        f"{len(plan.todo)} runs to do ({len(plan.complete)} complete), {estimate.total_steps} training "
+        f"steps: about {_duration(estimate.total_seconds)} of work, {_duration(estimate.wall_seconds)} "
+        f"wall-clock on {jobs} worker(s)",
+        highlight=False,
+    )
+    _out.print(f"estimate source: {estimate.source}", highlight=False)
+    for note in estimate.notes:
+        _out.print(f"note: {escape(note)}", highlight=False)
+
+
+@app.command()
+def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output directory.")) -> None:
+    """Rebuild report.md and the figures from the run directories under OUT/runs/ (no training)."""
+    from mhch.experiments.report import build_report
+
+    try:
+        result = build_report(out)
+    except (ValueError, OSError) as err:
+        raise _fail(str(err)) from None
+    _out.print(f"report: {result.path} ({result.n_runs} runs, {len(result.figures)} figures)")
+    if result.n_incomplete:
+        _out.print(f"{result.n_incomplete} incomplete run(s) left out", highlight=False)

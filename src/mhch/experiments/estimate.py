@@ -1,0 +1,197 @@
+"""What a grid will cost before it runs (``mhch reproduce --dry-run``).
+
+A run costs epochs x (training steps x seconds per step + validation dialogues x seconds per
+evaluated dialogue) + test dialogues x seconds per evaluated dialogue + a fixed start-up
+(process, imports, data). Steps per epoch come from the run's real split: ceil(train / batch
+size), capped by max_steps_per_epoch. The two per-unit costs come from one of:
+
+- ``calibrated``: a few real training steps and evaluations of each distinct model setting,
+  timed here with one torch thread (what each worker gets);
+- ``table``: :data:`STEP_SECONDS`, measured once per model family with :func:`calibrate` at
+  the default dimensions on the project's shared 2-core x86 machine (torch 2.13, one
+  thread); rough, and far too high for grids with smaller dimensions (the quick profile),
+  so the CLI calibrates unless told not to.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from mhch.experiments.grid import GridRun
+from mhch.training.config import RunConfig
+
+# Seconds per training step at the default dims and batch size, per model family, and the
+# batch size they were measured at (cost is taken as proportional to the batch size).
+STEP_SECONDS: dict[str, tuple[float, int]] = {
+    "rssn": (2.6, 32),  # 10.6 s at RSSN's batch of 128; CEM-RSSN measured 2.4 s at 32
+    "dami": (6.0, 128),
+    "logreg": (0.006, 32),
+}
+EVAL_FRACTION = 0.25  # evaluating a dialogue costs about this share of training on it (no backward)
+STARTUP_SECONDS = 4.0  # per run: data preparation, model construction, worker start-up
+CALIBRATION_STEPS = 2  # timed steps after one warm-up step
+
+
+@dataclass(frozen=True)
+class UnitCost:
+    step_seconds: float  # one training step at the run's batch size
+    eval_dialogue_seconds: float
+
+
+@dataclass(frozen=True)
+class SplitSizes:
+    train: int
+    validation: int
+    test: int
+
+
+@dataclass
+class RunEstimate:
+    run: GridRun
+    epochs: int
+    steps_per_epoch: int
+    seconds: float
+
+
+@dataclass
+class GridEstimate:
+    runs: list[RunEstimate]
+    jobs: int
+    source: str  # where the per-step figures come from, for the user
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def total_seconds(self) -> float:
+        return sum(r.seconds for r in self.runs)
+
+    @property
+    def wall_seconds(self) -> float:
+        """Total work spread over the workers, but never below the longest single run."""
+        if not self.runs:
+            return 0.0
+        return max(self.total_seconds / max(1, self.jobs), max(r.seconds for r in self.runs))
+
+    @property
+    def total_steps(self) -> int:
+        return sum(r.epochs * r.steps_per_epoch for r in self.runs)
+
+
+def family(model: str) -> str:
+    """The backbone a model's cost is dominated by (CEM adds no parameters)."""
+    for name in STEP_SECONDS:
+        if model == name or model.endswith(f"-{name}") or f"-{name}-" in model:
+            return name
+    return model
+
+
+def _cost_key(config: RunConfig) -> str:
+    params = {k: v for k, v in config.model_params.items() if k not in ("eta_c", "eta_s")}
+    return f"{config.model}|{config.data}|{sorted(params.items())!r}|{config.batch_size}"
+
+
+def table_cost(config: RunConfig) -> UnitCost | None:
+    seconds, batch = STEP_SECONDS.get(family(config.model), (None, None))
+    if seconds is None or batch is None:
+        return None
+    step = seconds * (config.batch_size or batch) / batch
+    return UnitCost(
+        step_seconds=step, eval_dialogue_seconds=EVAL_FRACTION * step / (config.batch_size or batch)
+    )
+
+
+def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCost, SplitSizes]:
+    """Time ``steps`` real training steps (after one warm-up step) and the evaluation of a
+    few validation dialogues, in this process with one torch thread."""
+    import torch
+
+    from mhch.data.batching import iterate_batches
+    from mhch.evaluation.evaluate import evaluate
+    from mhch.models.registry import build_model
+    from mhch.training.data import prepare_data
+
+    config = config.resolved()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(config.seed)
+        data = prepare_data(config)
+        truncation = config.training_defaults().truncation_limits()
+        model, _ = build_model(config.model, config.model_params, data.data_info)
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr or 1e-3)
+        model.train()
+        train = list(data.split.train)
+        times = []
+        for i, batch in enumerate(iterate_batches(train, config.batch_size or 32, truncation)):
+            if i > steps:
+                break
+            started = time.perf_counter()
+            loss = model.loss(model(batch), batch).total
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if i > 0:  # the first step pays one-off allocation costs
+                times.append(time.perf_counter() - started)
+        sample = list(data.split.validation)[:16]
+        started = time.perf_counter()
+        evaluate(model, sample, truncation, config.threshold)
+        eval_seconds = (time.perf_counter() - started) / max(1, len(sample))
+    finally:
+        torch.set_num_threads(threads)
+    step = sum(times) / len(times) if times else 0.0
+    sizes = SplitSizes(len(data.split.train), len(data.split.validation), len(data.split.test))
+    return UnitCost(step, eval_seconds), sizes
+
+
+def split_sizes(config: RunConfig) -> SplitSizes:
+    from mhch.training.data import prepare_data
+
+    split = prepare_data(config).split
+    return SplitSizes(len(split.train), len(split.validation), len(split.test))
+
+
+def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[int, int, float]:
+    """(epochs, steps per epoch, seconds) of one run."""
+    config = config.resolved()
+    epochs = int(config.epochs or 1)
+    steps = math.ceil(sizes.train / int(config.batch_size or 1))
+    if config.max_steps_per_epoch is not None:
+        steps = min(steps, config.max_steps_per_epoch)
+    per_epoch = steps * cost.step_seconds + sizes.validation * cost.eval_dialogue_seconds
+    seconds = epochs * per_epoch + sizes.test * cost.eval_dialogue_seconds + STARTUP_SECONDS
+    return epochs, steps, seconds
+
+
+def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True) -> GridEstimate:
+    """Cost of ``runs`` (pass only the runs still to do) on ``jobs`` workers."""
+    costs: dict[str, UnitCost] = {}
+    sizes: dict[tuple[str, int, int], SplitSizes] = {}
+    notes: list[str] = []
+    out: list[RunEstimate] = []
+    for run in runs:
+        config = run.config.resolved()
+        size_key = (config.data, config.fold, config.n_folds)
+        key = _cost_key(config)
+        if key not in costs:
+            if calibrated:
+                costs[key], sizes[size_key] = calibrate(config)
+            else:
+                cost = table_cost(config)
+                if cost is None:
+                    notes.append(f"no timing figure for model {config.model!r}; counted as 0 s per step")
+                    cost = UnitCost(0.0, 0.0)
+                costs[key] = cost
+        if size_key not in sizes:
+            sizes[size_key] = split_sizes(config)
+        epochs, steps, seconds = run_seconds(config, costs[key], sizes[size_key])
+        out.append(RunEstimate(run=run, epochs=epochs, steps_per_epoch=steps, seconds=seconds))
+    source = (
+        f"calibrated: {CALIBRATION_STEPS} timed training steps and 16 evaluated dialogues per model setting, "
+        "on this machine with one torch thread"
+        if calibrated
+        else "table: seconds per step measured once per model family at the default dimensions "
+        "(rough; too high for smaller dimensions)"
+    )
+    return GridEstimate(runs=out, jobs=jobs, source=source, notes=notes)

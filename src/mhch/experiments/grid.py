@@ -1,0 +1,430 @@
+"""Experiment grids: which runs make up a reproduction, read from a small TOML file.
+
+A grid is the product model x dataset x fold x seed, plus an optional parameter sweep.
+Schema (every table but ``[grid]`` is optional)::
+
+    [grid]
+    name = "quick"                      # default: the file's stem
+    datasets = ["makeup2", "clothing"]  # registry names, or paths to .json/.jsonl dialogue files
+    models = ["rssn", "cem-rssn-full", "dami"]
+    folds = [0]                         # public-subset folds (an original split ignores them)
+    seeds = [0, 1]
+    n_folds = 5
+    fallback_dataset = "synth"          # stands in for a named dataset whose files are missing
+    skip_missing = false                # without a fallback: drop missing datasets (true) or fail
+
+    [restrict]                          # the datasets a model runs on (a dataset given with
+    rssn = ["makeup2"]                  # --data that the file does not list is open to all)
+
+    [overrides]                         # RunConfig fields applied to every run
+    epochs = 2                          # (unset: the model's documented TrainingDefaults)
+    batch_size = 16
+    max_steps_per_epoch = 10
+
+    [params.rssn]                       # model parameters, validated by the model's config
+    hidden = 16
+
+    [sweep]                             # the Fig. 3 sensitivity sweep
+    model = "cem-rssn-full"             # must also be one of grid.models
+    param = "eta_c"                     # default
+    values = [0.0, 0.1, 1.0]
+    datasets = ["makeup2"]              # default: every dataset the model runs on
+
+Each run's directory name is derived from its config alone (see :func:`run_name`), so the
+same cell always maps to the same directory and a finished run is found again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+
+from mhch.training.config import RunConfig
+
+PROFILES: tuple[str, ...] = ("quick", "paper")
+
+# RunConfig fields a grid may set for every run ([overrides]); the others are the grid's axes.
+OVERRIDABLE = (
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "max_steps_per_epoch",
+    "threshold",
+    "dami_shuffle_bug",
+    "text",
+    "device",
+)
+# Fields that say where or how, not what: they do not change a run's identity.
+NOT_IDENTITY = ("model", "data", "fold", "seed", "data_dir", "device")
+
+
+class GridError(ValueError):
+    """A grid file or grid request that cannot be expanded; the message names the file."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class GridSection(_Strict):
+    name: str | None = None
+    datasets: list[str] = Field(min_length=1)
+    models: list[str] = Field(min_length=1)
+    folds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
+    n_folds: int = Field(5, ge=2)
+    fallback_dataset: str | None = None
+    skip_missing: bool = False
+
+    @model_validator(mode="after")
+    def _check(self) -> GridSection:
+        for axis in ("datasets", "models", "folds", "seeds"):
+            values = getattr(self, axis)
+            if len(set(values)) != len(values):
+                raise ValueError(f"grid.{axis} lists a value twice: {values}")
+        bad = [f for f in self.folds if not 0 <= f < self.n_folds]
+        if bad:
+            raise ValueError(f"grid.folds {bad} outside 0..{self.n_folds - 1} (n_folds = {self.n_folds})")
+        if any(s < 0 for s in self.seeds):
+            raise ValueError(f"grid.seeds must be >= 0, got {self.seeds}")
+        return self
+
+
+class SweepSection(_Strict):
+    model: str
+    param: str = "eta_c"
+    values: list[float] = Field(min_length=1)
+    datasets: list[str] | None = None
+
+
+class GridSpec(_Strict):
+    """A parsed grid file. ``source`` says where it came from (for messages)."""
+
+    grid: GridSection
+    restrict: dict[str, list[str]] = Field(default_factory=dict)
+    overrides: dict[str, Any] = Field(default_factory=dict)
+    params: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    sweep: SweepSection | None = None
+    source: str = "<grid>"
+    # The datasets the grid file itself lists (before --data): [restrict] applies to those.
+    _declared: list[str] | None = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _check(self) -> GridSpec:
+        unknown = sorted(set(self.overrides) - set(OVERRIDABLE))
+        if unknown:
+            raise ValueError(f"overrides: {unknown} cannot be set here; allowed: {', '.join(OVERRIDABLE)}")
+        return self
+
+    @property
+    def name(self) -> str:
+        return self.grid.name or Path(self.source).stem
+
+    def narrowed(
+        self,
+        *,
+        datasets: Sequence[str] | None = None,
+        models: Sequence[str] | None = None,
+        folds: Sequence[int] | None = None,
+        seeds: Sequence[int] | None = None,
+    ) -> GridSpec:
+        """A copy with some axes replaced (the CLI's --data/--models/--folds/--seeds)."""
+        update = {
+            axis: list(values)
+            for axis, values in (
+                ("datasets", datasets),
+                ("models", models),
+                ("folds", folds),
+                ("seeds", seeds),
+            )
+            if values
+        }
+        merged = self.grid.model_dump() | update
+        try:
+            grid = GridSection.model_validate(merged)
+        except ValidationError as err:
+            raise GridError(f"{self.source}: {_describe(err)}") from None
+        narrowed = self.model_copy(update={"grid": grid})
+        narrowed._declared = self.declared_datasets
+        return narrowed
+
+    @property
+    def declared_datasets(self) -> list[str]:
+        return list(self._declared if self._declared is not None else self.grid.datasets)
+
+
+def _describe(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        where = ".".join(str(p) for p in e["loc"])
+        parts.append(f"{where}: {e['msg']}" if where else e["msg"])
+    return "; ".join(parts)
+
+
+def parse_grid(text: str, source: str = "<grid>") -> GridSpec:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise GridError(f"{source}: not valid TOML: {err}") from None
+    try:
+        return GridSpec.model_validate({**raw, "source": source})
+    except ValidationError as err:
+        raise GridError(f"{source}: {_describe(err)}") from None
+
+
+def load_grid(path: Path | str) -> GridSpec:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise GridError(f"{path}: cannot read grid file: {err.strerror}") from None
+    return parse_grid(text, str(path))
+
+
+def load_profile(name: str) -> GridSpec:
+    """One of the grids shipped with mhch (``quick``, ``paper``)."""
+    if name not in PROFILES:
+        raise GridError(f"unknown profile {name!r}; profiles: {', '.join(PROFILES)} (or pass --grid FILE)")
+    text = (
+        resources.files("mhch.experiments")
+        .joinpath("grids")
+        .joinpath(f"{name}.toml")
+        .read_text(encoding="utf-8")
+    )
+    return parse_grid(text, f"{name}.toml")
+
+
+# ---------------------------------------------------------------------------------------------
+# Expansion
+
+
+@dataclass(frozen=True)
+class GridRun:
+    """One cell: the config to train and the name of its directory under OUT/runs/."""
+
+    config: RunConfig
+    name: str
+    in_sweep: bool = False
+
+
+@dataclass
+class Expansion:
+    runs: list[GridRun]
+    datasets: list[str]  # the datasets actually used, after fallbacks
+    notes: list[str] = field(default_factory=list)  # substitutions, skipped datasets or sweeps
+
+
+def missing_reason(name: str, data_dir: str | None = None) -> str | None:
+    """None when the dataset can be trained on, else why not (files missing, no labels).
+    Only file presence is checked, so expanding a grid stays fast."""
+    from mhch.data import registry  # imported here: the data layer is only needed to expand
+
+    if name.endswith((".json", ".jsonl")):
+        return None if Path(name).expanduser().is_file() else f"dataset file not found: {name}"
+    try:
+        spec = registry.get_spec(name)
+    except ValueError as err:
+        raise GridError(str(err)) from None
+    if not spec.has_handoff_labels:
+        raise GridError(f"dataset {name!r} has no handoff labels, so no MHCH model can be trained on it")
+    if not spec.files:  # generated (synth): nothing to find on disk
+        return None
+    root = registry.resolve_data_dir(data_dir)
+    present, missing = registry.present_files(spec, root)
+    if any(f.role in ("train", "eval", "test", "archive") for f in present):
+        return None
+    return registry.missing_message(spec, root, missing)
+
+
+def has_original_split(name: str, data_dir: str | None = None) -> bool:
+    """Whether the dataset's own training part is present, so that the trainer uses the
+    original train/eval/test split and ignores the fold."""
+    if name.endswith((".json", ".jsonl")):
+        return False
+    from mhch.data import registry
+
+    spec = registry.get_spec(name)
+    present, _ = registry.present_files(spec, registry.resolve_data_dir(data_dir))
+    return any(f.role == "train" for f in present)
+
+
+def dataset_available(name: str, data_dir: str | None = None) -> bool:
+    return missing_reason(name, data_dir) is None
+
+
+def _slug(text: str) -> str:
+    stem = Path(text).stem if text.endswith((".json", ".jsonl")) else text
+    return re.sub(r"[^A-Za-z0-9.]+", "_", stem).strip("_") or "data"
+
+
+def _model_param_defaults(model: str) -> dict[str, Any]:
+    try:
+        from mhch.models.registry import get_spec
+
+        return get_spec(model).config_cls().model_dump(mode="json")
+    except Exception:  # an unknown model or one that needs params: keep every given param
+        return {}
+
+
+def canonical_params(model: str, params: dict[str, Any]) -> dict[str, Any]:
+    """Model params without the entries that equal the model's defaults, so that an explicit
+    default (e.g. eta_c = 0.01 in a sweep) names the same run as an omitted one."""
+    defaults = _model_param_defaults(model)
+    return {k: v for k, v in sorted(params.items()) if k not in defaults or defaults[k] != v}
+
+
+def identity(config: RunConfig) -> dict[str, Any]:
+    """The fields of a config that change its result, beyond model/data/fold/seed, that
+    differ from RunConfig's defaults."""
+    base = RunConfig(model=config.model, data=config.data).model_dump(mode="json")
+    current = config.model_dump(mode="json")
+    return {k: v for k, v in current.items() if k not in NOT_IDENTITY and v != base[k]}
+
+
+def run_name(config: RunConfig) -> str:
+    """``{model}-{data}-fold{k}-seed{s}``, plus ``-{hash}`` of the non-default settings."""
+    name = f"{config.model}-{_slug(config.data)}-fold{config.fold}-seed{config.seed}"
+    extra = identity(config)
+    if extra:
+        digest = hashlib.sha256(json.dumps(extra, sort_keys=True).encode()).hexdigest()[:8]
+        name = f"{name}-{digest}"
+    return name
+
+
+def _make_config(spec: GridSpec, model: str, data: str, fold: int, seed: int, params: dict, data_dir):
+    try:
+        return RunConfig(
+            model=model,
+            model_params=canonical_params(model, params),
+            data=data,
+            data_dir=data_dir,
+            fold=fold,
+            n_folds=spec.grid.n_folds,
+            seed=seed,
+            **spec.overrides,
+        )
+    except ValidationError as err:
+        raise GridError(f"{spec.source}: run {model} on {data}: {_describe(err)}") from None
+
+
+def _check_models(spec: GridSpec) -> None:
+    """Unknown model names and invalid model params fail here, before anything runs."""
+    from mhch.models.registry import get_spec
+
+    for model in spec.grid.models:
+        try:
+            config_cls = get_spec(model).config_cls
+        except KeyError as err:
+            raise GridError(f"{spec.source}: {err.args[0]}") from None
+        params = spec.params.get(model, {})
+        if spec.sweep is not None and spec.sweep.model == model:
+            params = params | {spec.sweep.param: spec.sweep.values[0]}
+        try:
+            config_cls.model_validate(params)
+        except ValidationError as err:
+            raise GridError(f"{spec.source}: params.{model}: {_describe(err)}") from None
+
+
+def expand(
+    spec: GridSpec,
+    *,
+    data_dir: str | None = None,
+    is_available: Callable[[str], bool] | None = None,
+    original_split: Callable[[str], bool] | None = None,
+) -> Expansion:
+    """Every run of the grid, main grid first, then the sweep; identical cells once.
+
+    ``is_available`` / ``original_split`` replace the file checks under ``data_dir`` (tests).
+    A dataset with its original split gets only the first fold: every fold would train on
+    the same split."""
+    g = spec.grid
+    _check_models(spec)
+    notes: list[str] = []
+    substitute: dict[str, str] = {}
+    datasets: list[str] = []
+    for name in g.datasets:
+        if is_available is not None:
+            reason = None if is_available(name) else f"dataset {name!r} not found"
+        else:
+            reason = missing_reason(name, data_dir)
+        if reason is None:
+            chosen = name
+        elif g.fallback_dataset:
+            chosen = substitute[name] = g.fallback_dataset
+            notes.append(f"{reason}: using {g.fallback_dataset!r} instead")
+        elif g.skip_missing:
+            notes.append(f"{reason}: skipped")
+            continue
+        else:
+            raise GridError(f"{spec.source}: {reason}; or drop it with --data")
+        if chosen not in datasets:
+            datasets.append(chosen)
+    if not datasets:
+        raise GridError(f"{spec.source}: none of the grid's datasets is available ({'; '.join(notes)})")
+
+    # A stand-in inherits the restrictions of the dataset it replaces; a dataset the grid
+    # file does not list (given with --data) is open to every model.
+    restrict = {m: {substitute.get(d, d) for d in ds} for m, ds in spec.restrict.items()}
+    declared = {substitute.get(d, d) for d in spec.declared_datasets}
+
+    def runs_on(model: str, data: str) -> bool:
+        return model not in restrict or data in restrict[model] or data not in declared
+
+    if original_split is None:
+        original_split = (
+            (lambda _name: False)
+            if is_available is not None
+            else (lambda name: has_original_split(name, data_dir))
+        )
+    single_fold = {d for d in datasets if original_split(d)}
+    for d in sorted(single_fold):
+        if len(g.folds) > 1:
+            notes.append(
+                f"dataset {d!r} has its original train/eval/test split: folds ignored, fold {g.folds[0]} only"
+            )
+
+    runs: list[GridRun] = []
+    seen: set[str] = set()
+
+    def add(model: str, data: str, params: dict, in_sweep: bool) -> None:
+        for fold in g.folds[:1] if data in single_fold else g.folds:
+            for seed in g.seeds:
+                config = _make_config(spec, model, data, fold, seed, params, data_dir)
+                name = run_name(config)
+                if name not in seen:
+                    seen.add(name)
+                    runs.append(GridRun(config=config, name=name, in_sweep=in_sweep))
+
+    for data in datasets:
+        for model in g.models:
+            if runs_on(model, data):
+                add(model, data, spec.params.get(model, {}), in_sweep=False)
+
+    sweep = spec.sweep
+    if sweep is not None:
+        if sweep.model not in g.models:
+            notes.append(f"sweep skipped: its model {sweep.model!r} is not among the grid's models")
+        else:
+            wanted = None if sweep.datasets is None else {substitute.get(d, d) for d in sweep.datasets}
+            targets = [
+                d
+                for d in datasets
+                if runs_on(sweep.model, d) and (wanted is None or d in wanted or d not in declared)
+            ]
+            if not targets:
+                notes.append(f"sweep skipped: none of its datasets {sorted(wanted or [])} is in the grid")
+            for data in targets:
+                for value in sweep.values:
+                    params = spec.params.get(sweep.model, {}) | {sweep.param: value}
+                    add(sweep.model, data, params, in_sweep=True)
+    return Expansion(runs=runs, datasets=datasets, notes=notes)

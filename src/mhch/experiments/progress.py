@@ -1,0 +1,117 @@
+"""One live progress display for a whole grid: runs done / running / left, elapsed time and
+an estimate of the time remaining (from the runs finished so far in this session)."""
+
+from __future__ import annotations
+
+import time
+from types import TracebackType
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn
+
+from mhch.experiments.executors import RunEvent
+
+
+def format_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "?"
+    seconds = int(round(seconds))
+    days, rest = divmod(seconds, 86400)
+    hours, rest = divmod(rest, 3600)
+    minutes, secs = divmod(rest, 60)
+    if days:
+        return f"{days}d {hours:02d}:{minutes:02d}:{secs:02d}"
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+
+
+class GridProgress:
+    """Receives executor events (``on_update``) and shows them; also usable without a display
+    (``console=None``) to keep the counts, which the tests read."""
+
+    def __init__(self, total: int, skipped: int, jobs: int, console: Console | None = None) -> None:
+        self.total = total
+        self.skipped = skipped  # complete before this session: counted as done
+        self.jobs = max(1, jobs)
+        self.done = 0
+        self.failed = 0
+        self.running = 0
+        self.run_seconds: list[float] = []
+        self.started = time.monotonic()
+        self._console = console
+        self._progress: Progress | None = None
+        self._task = None
+
+    @property
+    def left(self) -> int:
+        return self.total - self.skipped - self.done - self.failed - self.running
+
+    def remaining_seconds(self) -> float | None:
+        """Mean time of this session's finished runs x runs still to do, spread over the workers."""
+        if not self.run_seconds:
+            return None
+        mean = sum(self.run_seconds) / len(self.run_seconds)
+        todo = self.left + self.running * 0.5  # runs in flight are, on average, half done
+        return mean * todo / min(self.jobs, max(1, self.left + self.running))
+
+    def status_line(self) -> str:
+        finished = self.skipped + self.done
+        parts = [
+            f"done {finished}/{self.total}" + (f" ({self.skipped} already complete)" if self.skipped else ""),
+            f"running {self.running}",
+            f"left {self.left}",
+        ]
+        if self.failed:
+            parts.append(f"failed {self.failed}")
+        parts.append(f"elapsed {format_duration(time.monotonic() - self.started)}")
+        parts.append(f"remaining ~{format_duration(self.remaining_seconds())}")
+        return " | ".join(parts)
+
+    def on_update(self, event: RunEvent) -> None:
+        if event.kind == "started":
+            self.running += 1
+        elif event.kind in ("done", "failed"):
+            self.running -= 1
+            if event.kind == "done":
+                self.done += 1
+                if event.result is not None:
+                    self.run_seconds.append(event.result.seconds)
+            else:
+                self.failed += 1
+                if self._console is not None and event.result is not None and event.job is not None:
+                    name, error = event.job.run_dir.name, escape(event.result.error or "")
+                    self._console.print(f"[red]run {name} failed:[/red] {error}")
+        self._refresh()
+
+    def _refresh(self) -> None:
+        if self._progress is not None:
+            self._progress.update(
+                self._task,
+                completed=self.skipped + self.done + self.failed,
+                status=self.status_line(),
+            )
+
+    def __enter__(self) -> GridProgress:
+        if self._console is not None:
+            self._progress = Progress(
+                TextColumn("[bold]grid"),
+                BarColumn(),
+                TextColumn("{task.fields[status]}"),
+                console=self._console,
+                refresh_per_second=2,
+            )
+            self._task = self._progress.add_task(
+                "grid", total=self.total, completed=self.skipped, status=self.status_line()
+            )
+            self._progress.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._refresh()
+        if self._progress is not None:
+            self._progress.stop()

@@ -1,0 +1,123 @@
+"""`mhch reproduce` end to end with the real trainer on a tiny grid (60 synthetic dialogues
+in a JSONL file, 2 models x 2 seeds, 1 epoch of 2 steps), through local worker processes
+and through a local Ray instance: both must write the same report, holding the runs' own
+numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+
+TINY = {"embedding_dim": 8, "rnn_dim": 4, "dense_dim": 8, "attention_size": 4, "heads": 1, "ff_dim": 8}
+GRID = f"""
+[grid]
+name = "tiny"
+datasets = ["DATA"]
+models = ["rssn", "cem-rssn-full"]
+folds = [0]
+seeds = [0, 1]
+
+[overrides]
+epochs = 1
+batch_size = 8
+max_steps_per_epoch = 2
+
+[params.rssn]
+{chr(10).join(f"{k} = {v}" for k, v in TINY.items())}
+
+[params.cem-rssn-full]
+pre_epochs = 0
+backbone = {{ {", ".join(f"{k} = {v}" for k, v in TINY.items())} }}
+"""
+
+
+def _reproduce(grid: Path, out: Path, *extra: str) -> str:
+    # One worker: on the shared 2-core machine a second one costs more (imports) than it saves;
+    # parallel workers are tested with a fake worker in test_executors.py.
+    args = ["reproduce", "--grid", str(grid), "--out", str(out), "--jobs", "1", *extra]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+@pytest.fixture(scope="module")
+def grid_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from mhch.data.readers.jsonl import write_jsonl
+    from mhch.data.synth import generate_dialogues
+
+    folder = tmp_path_factory.mktemp("grid")
+    # Few dialogues keep the evaluation passes short; synthetic ones need no data directory.
+    write_jsonl(generate_dialogues(60, seed=0), folder / "tiny.jsonl")
+    path = folder / "tiny.toml"
+    path.write_text(GRID.replace("DATA", str(folder / "tiny.jsonl")), encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def local_out(grid_file: Path) -> Path:
+    out = grid_file.parent / "local"
+    output = _reproduce(grid_file, out)
+    assert "4 runs: 0 were already complete, 4 ran here, 0 failed" in output
+    return out
+
+
+def _metrics(out: Path) -> dict[str, dict[str, float]]:
+    return {
+        run.name: json.loads((run / "metrics.json").read_text(encoding="utf-8"))
+        for run in sorted((out / "runs").iterdir())
+    }
+
+
+def test_report_holds_the_numbers_of_the_runs(local_out: Path) -> None:
+    runs = _metrics(local_out)
+    assert len(runs) == 4 and all(m["selected_epoch"] == 1 for m in runs.values())
+    report = (local_out / "report.md").read_text(encoding="utf-8")
+    assert (local_out / "fig4_tiny.jsonl.png").read_bytes()[:4] == b"\x89PNG"
+
+    # Every run's F1 and IC (in %) in the list of runs, and the per-model mean in the summary table.
+    for name, m in runs.items():
+        row = next(line for line in report.splitlines() if line.startswith(f"| `{name}` |"))
+        assert f"| {100 * m['f1']:.1f} |" in row and row.endswith(f"| {100 * m['ic']:.1f} |")
+    for model, label in (("rssn", "RSSN"), ("cem-rssn-full", "CEM-RSSN(full)")):
+        f1 = [100 * m["f1"] for name, m in runs.items() if name.startswith(f"{model}-tiny")]
+        mean = sum(f1) / 2
+        row = next(line for line in report.splitlines() if line.startswith(f"| tiny.jsonl | {label} |"))
+        assert f"| 2 | {mean:.1f}" in row
+
+    # Fig. 4 table: RSSN vs CEM-RSSN(full), IC means from the runs.
+    ic = {
+        model: [100 * m["ic"] for n, m in runs.items() if n.startswith(f"{model}-tiny")]
+        for model in ("rssn", "cem-rssn-full")
+    }
+    fig4 = report.split("## Fig. 4")[1]
+    ic_row = next(line for line in fig4.splitlines() if line.startswith("| IC |"))
+    assert f"| {sum(ic['rssn']) / 2:.1f}" in ic_row and f"| {sum(ic['cem-rssn-full']) / 2:.1f}" in ic_row
+
+
+def test_a_second_invocation_skips_the_complete_runs(grid_file: Path, local_out: Path) -> None:
+    before = _metrics(local_out)
+    output = _reproduce(grid_file, local_out)
+    assert "4 runs: 4 were already complete, 0 ran here" in output
+    assert _metrics(local_out) == before
+
+
+def test_dry_run_lists_the_grid_and_its_cost(grid_file: Path, tmp_path: Path) -> None:
+    output = _reproduce(grid_file, tmp_path / "dry", "--dry-run", "--no-calibrate")
+    assert "grid" in output and "4 runs to do (0 complete), 8 training steps" in output
+    assert "estimate source: table" in output
+    assert not (tmp_path / "dry").exists()  # a dry run writes nothing
+
+
+def test_ray_executor_writes_the_same_report(grid_file: Path, local_out: Path) -> None:
+    ray_out = grid_file.parent / "ray"
+    output = _reproduce(grid_file, ray_out, "--executor", "ray")
+    assert "4 ran here, 0 failed" in output
+    assert _metrics(ray_out) == _metrics(local_out)
+    assert (ray_out / "report.md").read_text(encoding="utf-8") == (local_out / "report.md").read_text(
+        encoding="utf-8"
+    )

@@ -1,0 +1,81 @@
+"""Executors and the grid runner with a fake worker: parallel processes, failures reported
+per run, completed runs skipped on the next invocation. (Ray runs the real trainer in
+test_end_to_end.py.)"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from fake_workers import UNLUCKY_SEED, fake_train
+
+from mhch.experiments.executors import LocalExecutor, RunEvent, RunJob
+from mhch.experiments.grid import parse_grid
+from mhch.experiments.progress import GridProgress
+from mhch.experiments.runner import execute_plan, plan_grid
+from mhch.training.config import RunConfig
+
+
+def _jobs(tmp_path: Path, seeds: list[int]) -> list[RunJob]:
+    return [
+        RunJob(RunConfig(model="rssn", data="synth", seed=s), tmp_path / "runs" / f"rssn-seed{s}")
+        for s in seeds
+    ]
+
+
+def test_local_executor_runs_in_worker_processes_and_reports_failures(tmp_path: Path) -> None:
+    events: list[RunEvent] = []
+    jobs = _jobs(tmp_path, [1, 2, UNLUCKY_SEED, 4])
+    results = LocalExecutor(jobs=2, worker=fake_train).run(jobs, events.append)
+
+    by_seed = {r.job.config.seed: r for r in results}
+    assert sorted(by_seed) == [1, 2, 4, UNLUCKY_SEED]
+    assert by_seed[UNLUCKY_SEED].status == "failed"
+    assert "ValueError: seed 13 is unlucky" in (by_seed[UNLUCKY_SEED].error or "")
+    assert [by_seed[s].metrics["f1"] for s in (1, 2, 4)] == [0.01, 0.02, 0.04]
+    pids = {by_seed[s].metrics["pid"] for s in (1, 2, 4)}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2  # at most --jobs worker processes
+
+    kinds = [e.kind for e in events if e.kind != "tick"]
+    assert kinds.count("started") == 4 and kinds.count("done") == 3 and kinds.count("failed") == 1
+    # never more than 2 runs in flight
+    in_flight = peak = 0
+    for kind in kinds:
+        in_flight += {"started": 1, "done": -1, "failed": -1}[kind]
+        peak = max(peak, in_flight)
+    assert peak == 2
+
+
+def test_progress_counts_done_running_left() -> None:
+    progress = GridProgress(total=5, skipped=1, jobs=2)
+    job = _jobs(Path("/x"), [0])[0]
+    progress.on_update(RunEvent("started", job))
+    progress.on_update(RunEvent("started", job))
+    assert (progress.done, progress.running, progress.left) == (0, 2, 2)
+    assert progress.remaining_seconds() is None  # nothing finished yet: no basis for a guess
+    from mhch.experiments.executors import RunResult
+
+    progress.on_update(RunEvent("done", job, RunResult(job, "done", seconds=10.0)))
+    assert (progress.done, progress.running, progress.left) == (1, 1, 2)
+    # mean 10 s x (2 left + 0.5 for the one in flight) / 2 workers = 12.5 s
+    assert progress.remaining_seconds() == pytest.approx(12.5)
+    assert progress.status_line().startswith("done 2/5 (1 already complete) | running 1 | left 2")
+
+
+def test_an_interrupted_grid_resumes_with_the_runs_not_complete(tmp_path: Path) -> None:
+    spec = parse_grid('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1, 2]\n', "g.toml")
+    out = tmp_path / "out"
+    plan = plan_grid(spec, out)
+    assert [p.status for p in plan.runs] == ["pending"] * 3
+    # As if the grid had been stopped after its first run.
+    fake_train(plan.runs[0].run.config.model_dump(mode="json"), str(plan.runs[0].run_dir))
+    (plan.runs[1].run_dir).mkdir(parents=True)
+    (plan.runs[1].run_dir / "epochs.jsonl").write_text("{}\n", encoding="utf-8")
+
+    again = plan_grid(spec, out)
+    assert [p.status for p in again.runs] == ["complete", "partial", "pending"]
+    results = execute_plan(again, LocalExecutor(jobs=2, worker=fake_train))
+    assert sorted(r.job.config.seed for r in results) == [1, 2]
+    assert [p.status for p in plan_grid(spec, out).runs] == ["complete"] * 3
+    assert execute_plan(plan_grid(spec, out), LocalExecutor(jobs=2, worker=fake_train)) == []

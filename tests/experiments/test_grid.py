@@ -1,0 +1,197 @@
+"""Grid files: parsing, clear errors, expansion (restrict, fallback, sweep) and run names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mhch.experiments.grid import (
+    GridError,
+    expand,
+    load_grid,
+    load_profile,
+    missing_reason,
+    parse_grid,
+    run_name,
+)
+from mhch.training.config import RunConfig
+
+GRID = """
+[grid]
+name = "t"
+datasets = ["makeup2", "clothing"]
+models = ["rssn", "cem-rssn-full", "dami"]
+folds = [0, 1]
+seeds = [3]
+
+[restrict]
+rssn = ["makeup2"]
+cem-rssn-full = ["makeup2"]
+
+[overrides]
+epochs = 1
+max_steps_per_epoch = 2
+
+[params.rssn]
+rnn_dim = 8
+
+[sweep]
+model = "cem-rssn-full"
+values = [0.0, 0.01, 1.0]
+datasets = ["makeup2"]
+"""
+
+
+def everything(_name: str) -> bool:
+    return True
+
+
+def test_expansion_follows_restrict_and_dedupes_the_default_eta_c() -> None:
+    spec = parse_grid(GRID, "t.toml")
+    exp = expand(spec, is_available=everything)
+    cells = [(r.config.model, r.config.data, r.config.fold, r.in_sweep) for r in exp.runs]
+    main = [c for c in cells if not c[3]]
+    # makeup2: rssn, cem-rssn-full, dami; clothing: dami only (restrict) -> 4 x 2 folds
+    assert len(main) == 8
+    assert ("rssn", "clothing", 0, False) not in cells and ("dami", "clothing", 1, False) in cells
+    # sweep: 3 values x 2 folds, but eta_c = 0.01 is CEM's default = the main grid's run
+    sweep = [r for r in exp.runs if r.in_sweep]
+    assert sorted({r.config.model_params["eta_c"] for r in sweep}) == [0.0, 1.0]
+    assert len(sweep) == 4
+    assert len({r.name for r in exp.runs}) == len(exp.runs) == 12
+    first = exp.runs[0].config
+    assert (first.epochs, first.max_steps_per_epoch, first.seed, first.n_folds) == (1, 2, 3, 5)
+    assert first.model_params == {"rnn_dim": 8}
+
+
+def test_missing_dataset_is_replaced_by_the_fallback_everywhere() -> None:
+    text = GRID.replace("seeds = [3]", 'seeds = [3]\nfallback_dataset = "synth"')
+    exp = expand(parse_grid(text, "t.toml"), is_available=lambda name: name != "makeup2")
+    assert exp.datasets == ["synth", "clothing"]
+    assert any("makeup2" in n and "synth" in n for n in exp.notes)
+    # restrict and sweep lists follow the substitution: the RSSN family and the sweep go to synth
+    on = {(r.config.model, r.config.data) for r in exp.runs}
+    assert ("rssn", "synth") in on and ("rssn", "clothing") not in on
+    assert {r.config.data for r in exp.runs if r.in_sweep} == {"synth"}
+
+
+def test_missing_dataset_without_fallback_is_skipped_or_an_error() -> None:
+    with pytest.raises(GridError, match=r"t\.toml: dataset 'clothing' not found"):
+        expand(parse_grid(GRID, "t.toml"), is_available=lambda name: name != "clothing")
+    text = GRID.replace("seeds = [3]", "seeds = [3]\nskip_missing = true")
+    exp = expand(parse_grid(text, "t.toml"), is_available=lambda name: name != "clothing")
+    assert exp.datasets == ["makeup2"] and any("skipped" in n for n in exp.notes)
+
+
+def test_a_dataset_with_its_original_split_runs_one_fold() -> None:
+    exp = expand(
+        parse_grid(GRID, "t.toml"), is_available=everything, original_split=lambda d: d == "clothing"
+    )
+    assert {r.config.fold for r in exp.runs if r.config.data == "clothing"} == {0}
+    assert {r.config.fold for r in exp.runs if r.config.data == "makeup2"} == {0, 1}
+    assert any("'clothing' has its original" in n for n in exp.notes)
+
+
+def test_narrowing_opens_unnamed_datasets_and_drops_a_sweep_without_its_model() -> None:
+    spec = parse_grid(GRID, "t.toml").narrowed(datasets=["synth"], models=["rssn"], seeds=[0, 1])
+    exp = expand(spec, is_available=everything)
+    # synth is named in no restrict list, so rssn runs on it; the sweep model is gone
+    assert {(r.config.model, r.config.data) for r in exp.runs} == {("rssn", "synth")}
+    assert len(exp.runs) == 4
+    assert any("sweep skipped" in n for n in exp.notes)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[grid\nmodels = 1", "t.toml: not valid TOML"),
+        ('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nfold = [0]', "grid.fold: Extra inputs"),
+        ('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nfolds = [7]', r"folds \[7\] outside 0..4"),
+        ('[grid]\ndatasets = ["synth"]\nmodels = ["rssn", "rssn"]', "lists a value twice"),
+        ('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n[overrides]\nseed = 3', r"overrides: \['seed'\]"),
+        ('[grid]\ndatasets = []\nmodels = ["rssn"]', "grid.datasets"),
+    ],
+)
+def test_bad_grid_files_name_the_file_and_the_problem(text: str, message: str) -> None:
+    with pytest.raises(GridError, match=message):
+        parse_grid(text, "t.toml")
+
+
+def test_unknown_models_and_bad_params_fail_before_running() -> None:
+    bad_model = parse_grid('[grid]\ndatasets = ["synth"]\nmodels = ["rsn"]', "t.toml")
+    with pytest.raises(GridError, match="unknown model 'rsn'"):
+        expand(bad_model, is_available=everything)
+    bad_param = parse_grid(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n[params.rssn]\nrnn = 3', "t.toml"
+    )
+    with pytest.raises(GridError, match="params.rssn: rnn: Extra inputs"):
+        expand(bad_param, is_available=everything)
+
+
+def test_load_grid_reports_a_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(GridError, match="cannot read grid file"):
+        load_grid(tmp_path / "nope.toml")
+    path = tmp_path / "mine.toml"
+    path.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n', encoding="utf-8")
+    assert load_grid(path).name == "mine"
+
+
+def test_run_names_are_deterministic_and_hash_only_what_changes_results() -> None:
+    plain = RunConfig(model="rssn", data="makeup2", fold=2, seed=1)
+    assert run_name(plain) == "rssn-makeup2-fold2-seed1"
+    # where the data lives, or on which device, is not part of a run's identity
+    assert run_name(plain.model_copy(update={"data_dir": "/x", "device": "cuda"})) == run_name(plain)
+    a = RunConfig(model="cem-rssn-full", data="makeup2", model_params={"eta_c": 0.1})
+    b = RunConfig(model="cem-rssn-full", data="makeup2", model_params={"eta_c": 1.0})
+    assert run_name(a) != run_name(b)
+    assert (
+        run_name(a).startswith("cem-rssn-full-makeup2-fold0-seed0-") and len(run_name(a).split("-")[-1]) == 8
+    )
+    assert run_name(RunConfig(model="rssn", data="/tmp/my data.jsonl")) == "rssn-my_data-fold0-seed0"
+
+
+def test_shipped_profiles_expand() -> None:
+    quick = expand(load_profile("quick"), is_available=everything)
+    # makeup2: 4 RSSN-family models + DAMI; clothing: DAMI + CEM-DAMI(C); x 3 seeds; sweep 0, 0.1, 1 x 3
+    assert len(quick.runs) == (5 + 2) * 3 + 3 * 3
+    assert all(r.config.epochs == 2 and r.config.max_steps_per_epoch for r in quick.runs)
+    paper = load_profile("paper")
+    full = expand(paper, is_available=everything)
+    assert all(r.config.epochs is None for r in full.runs)  # the documented defaults
+    # Table 1 family (2 models x 2 datasets) + Table 3 family (5 x 2) = 14 cells x 15 + sweep 7 x 15
+    assert len(full.runs) == 14 * 15 + 7 * 15
+    with pytest.raises(GridError, match="unknown profile"):
+        load_profile("fast")
+
+
+def test_availability_checks_files_under_the_data_dir(data_dir: Path, tmp_path: Path) -> None:
+    assert missing_reason("makeup2", str(data_dir)) is None
+    assert missing_reason("synth", str(tmp_path)) is None
+    reason = missing_reason("makeup2", str(tmp_path))
+    assert reason is not None and "makeup2/eval.pkl" in reason
+    assert missing_reason(str(tmp_path / "none.jsonl")) is not None
+    with pytest.raises(GridError, match="unknown dataset"):
+        missing_reason("makeup9", str(data_dir))
+
+
+def test_cli_turns_grid_errors_into_one_line(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from mhch.cli.main import app
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["nosuchmodel"]\n', encoding="utf-8")
+    runner = CliRunner()
+    result = runner.invoke(app, ["reproduce", "--grid", str(bad), "--dry-run", "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "error:" in result.output and "bad.toml" in result.output and "nosuchmodel" in result.output
+    assert "Traceback" not in result.output
+    wrong = runner.invoke(app, ["reproduce", "--profile", "quick", "--seeds", "x", "--dry-run"])
+    assert wrong.exit_code == 2 and "--seeds takes integers" in wrong.output
+    good = tmp_path / "good.toml"
+    good.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n', encoding="utf-8")
+    executor = runner.invoke(
+        app, ["reproduce", "--grid", str(good), "--executor", "slurm", "--out", str(tmp_path)]
+    )
+    assert executor.exit_code == 2 and "unknown executor 'slurm'" in executor.output

@@ -1,0 +1,177 @@
+"""The report, built from fake run directories whose numbers are known."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from fake_runs import write_run
+from scipy import stats as scipy_stats
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+from mhch.experiments.report import ReportError, ReportResult, build_report, load_runs
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _row(report: str, *starts: str) -> str:
+    """The first table row whose leading cells are ``starts``."""
+    prefix = "| " + " | ".join(starts) + " |"
+    rows = [line for line in report.splitlines() if line.startswith(prefix)]
+    assert rows, f"no row starting with {prefix!r}"
+    return rows[0]
+
+
+def _cells(row: str) -> list[str]:
+    return [c.strip() for c in row.strip("|").split("|")]
+
+
+@pytest.fixture(scope="module")
+def grid_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("report") / "out"
+    make_run = write_run
+    # Makeup2: RSSN vs CEM-RSSN(full), 3 seeds each, paired by seed.
+    rssn_ic, cem_ic = [0.60, 0.62, 0.67], [0.50, 0.55, 0.52]
+    for seed in range(3):
+        make_run(out, "rssn", "makeup2", seed, {"f1": 0.60 + 0.02 * seed, "ic": rssn_ic[seed], "gt_1": 0.70})
+        make_run(
+            out,
+            "cem-rssn-full",
+            "makeup2",
+            seed,
+            {"f1": 0.64, "ic": cem_ic[seed], "gt_1": 0.75 + 0.01 * seed},
+        )
+    # The eta_c sweep of CEM-RSSN(full): must not leak into the main tables.
+    for eta, f1 in ((0.0, 0.10), (1.0, 0.20)):
+        for seed in range(2):
+            make_run(out, "cem-rssn-full", "makeup2", seed, {"f1": f1, "ic": 0.9}, params={"eta_c": eta})
+    # Clothing: DAMI vs CEM-DAMI(C), 2 seeds; DAMI's own Mac.F1 differs from sklearn's.
+    for seed in range(2):
+        make_run(
+            out,
+            "dami",
+            "clothing",
+            seed,
+            {"f1": 0.66, "macro_f1": 0.70, "macro_f1_dami": 0.80, "ic": 0.58 + 0.02 * seed},
+        )
+        make_run(
+            out, "cem-dami-c", "clothing", seed, {"f1": 0.67, "macro_f1_dami": 0.81, "ic": 0.50 + 0.04 * seed}
+        )
+    # A dataset without published numbers, and an unfinished run.
+    make_run(out, "rssn", "synth", 0, {"f1": 0.3})
+    make_run(out, "rssn", "synth", 1, {"f1": 0.5}, complete=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def built(grid_out: Path) -> ReportResult:
+    return build_report(grid_out)
+
+
+def test_tables_hold_means_and_stds_over_runs_beside_the_paper(built: ReportResult) -> None:
+    result = built
+    report = result.path.read_text(encoding="utf-8")
+    assert result.n_runs == 15 and result.n_incomplete == 1
+    assert "1 incomplete run(s) are left out" in report
+
+    # Table 3, Makeup2 block: n, F1, Mac.F1, GT-I, GT-II, GT-III. RSSN F1 60/62/64 -> 62.0 ± 2.0.
+    rssn = _cells(_row(report, "RSSN", "ours"))
+    assert rssn[2:4] == ["faithful", "public-subset"]
+    assert rssn[4:10] == ["0", "–", "–", "–", "–", "–"]  # no Clothes runs
+    assert rssn[10:13] == ["3", "62.0 ± 2.0", "50.0 ± 0.0"]
+    paper = _cells(_row(report, "RSSN", "paper"))
+    assert paper[2:4] == ["as published", "original 8:1:1"]
+    assert paper[10:16] == ["", "63.5", "80.2", "74.9", "76.5", "77.7"]
+    # CEM-RSSN(full): only the 3 main-grid runs (eta_c = 0.01), not the sweep's F1 of 10 and 20.
+    cem = _cells(_row(report, "CEM-RSSN(full)", "ours"))
+    assert cem[2] == "paper preset, faithful"
+    assert cem[10:13] == ["3", "64.0 ± 0.0", "50.0 ± 0.0"]
+    assert _cells(_row(report, "CEM-RSSN(full)", "paper"))[11] == "64.8"
+
+    # Table 1 uses DAMI's Macro F1 (macro_f1_dami), not sklearn's.
+    dami = _cells(_row(report, "DAMI", "ours"))
+    assert dami[4:7] == ["2", "66.0 ± 0.0", "80.0 ± 0.0"]
+    assert _cells(_row(report, "CEM-DAMI(C)", "paper"))[5:10] == ["67.5", "79.7", "69.7", "77.6", "81.5"]
+
+    # Other datasets: the synth run alone.
+    synth = _cells(_row(report, "synth", "RSSN"))
+    assert synth[4:6] == ["1", "30.0"]
+
+
+def test_ic_table_and_ttests_match_scipy(built: ReportResult) -> None:
+    report = built.path.read_text(encoding="utf-8")
+    # Table 4: DAMI IC 58/60 -> 59.0 ± 1.4; paper 59.0 (Clothing) and 56.6 (Makeup1).
+    ic_rows = [line for line in report.split("## Table 4")[1].splitlines() if line.startswith("| DAMI |")]
+    assert _cells(ic_rows[0])[4:6] == ["2", "59.0 ± 1.4"]
+    assert _cells(ic_rows[1])[4:8] == ["", "59.0", "", "56.6"]
+
+    # Fig. 4 table: IC of RSSN (60, 62, 67) vs CEM (50, 55, 52), in %.
+    fig4 = report.split("## Fig. 4")[1].split("## Fig. 3")[0]
+    ic = _cells(_row(fig4, "IC"))
+    student = scipy_stats.ttest_ind([60, 62, 67], [50, 55, 52], equal_var=True)
+    welch = scipy_stats.ttest_ind([60, 62, 67], [50, 55, 52], equal_var=False)
+    paired = scipy_stats.ttest_rel([60, 62, 67], [50, 55, 52])
+    assert ic[1:4] == ["63.0 ± 3.6", "52.3 ± 2.5", "-10.7"]
+    assert ic[4] == f"t = {student.statistic:.2f}, p = {student.pvalue:.3f}"
+    assert ic[5] == f"t = {welch.statistic:.2f}, p = {welch.pvalue:.3f}"
+    assert ic[6] == f"t = {paired.statistic:.2f}, p = {paired.pvalue:.3f}, 3 pairs"
+    assert welch.pvalue != pytest.approx(student.pvalue)  # the two tests really differ here
+    # GT-II is 0.5 in every run: no variance, so no test rather than a NaN
+    assert _cells(_row(fig4, "GT-II"))[4:7] == ["n/a", "n/a", "n/a"]
+
+
+def test_figures_are_written_as_png(built: ReportResult, grid_out: Path) -> None:
+    result = built
+    names = sorted(p.name for p in result.figures)
+    assert names == ["fig3_eta_c_cem-rssn-full.png", "fig4_makeup2.png"]
+    for path in result.figures:
+        data = path.read_bytes()
+        assert data[:8] == PNG_MAGIC and len(data) > 10_000
+        assert f"]({path.name})" in result.path.read_text(encoding="utf-8")
+    assert not list(grid_out.glob(".*"))  # no temporary files left behind
+
+    # Fig. 3 table: eta_c 0 / 0.01 / 1 with the sweep's F1.
+    report = result.path.read_text(encoding="utf-8")
+    sweep = report.split("## Fig. 3")[1]
+    assert _cells(_row(sweep, "Makeup2", "0"))[1:4] == ["0", "2", "10.0 ± 0.0"]
+    assert _cells(_row(sweep, "Makeup2", "0.01"))[2:4] == ["3", "64.0 ± 0.0"]
+    assert _cells(_row(sweep, "Makeup2", "1"))[2:4] == ["2", "20.0 ± 0.0"]
+
+
+def test_runs_in_different_settings_are_not_pooled(tmp_path: Path) -> None:
+    make_run = write_run
+    out = tmp_path / "out"
+    make_run(out, "rssn", "makeup2", 0, {"f1": 0.2}, epochs=1)
+    make_run(out, "rssn", "makeup2", 0, {"f1": 0.6}, epochs=80)
+    report = build_report(out).path.read_text(encoding="utf-8")
+    rows = [_cells(r) for r in report.splitlines() if re.match(r"\| RSSN \[[0-9a-f]{6}\] \| ours", r)]
+    assert sorted(r[11] for r in rows) == ["20.0", "60.0"]
+
+
+def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:
+    make_run = write_run
+    out = tmp_path / "out"
+    make_run(out, "rssn", "makeup2", 0, {"f1": 0.2})
+    broken = make_run(out, "rssn", "makeup2", 1, {"f1": 0.4})
+    (broken / "config.json").write_text("{not json", encoding="utf-8")
+    loaded = load_runs(out)
+    assert len(loaded.records) == 1
+    assert loaded.problems and broken.name in loaded.problems[0]
+    report = build_report(out).path.read_text(encoding="utf-8")
+    assert f"warning: {broken.name}: unreadable run directory" in report
+
+
+def test_report_command(built: ReportResult, grid_out: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    before = built.path.read_text(encoding="utf-8")
+    done = runner.invoke(app, ["report", str(grid_out)])
+    assert done.exit_code == 0, done.output
+    assert "15 runs, 2 figures" in done.output
+    assert built.path.read_text(encoding="utf-8") == before  # rebuilt from the same runs: same report
+    missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
+    assert missing.exit_code == 2
+    assert "no runs/ directory" in missing.output
+    with pytest.raises(ReportError):
+        build_report(tmp_path / "nothing")
