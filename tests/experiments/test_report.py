@@ -125,7 +125,7 @@ def test_ic_table_and_ttests_match_scipy(built: ReportResult) -> None:
 def test_figures_are_written_as_png(built: ReportResult, grid_out: Path) -> None:
     result = built
     names = sorted(p.name for p in result.figures)
-    assert names == ["fig3_eta_c_cem-rssn-full.png", "fig4_makeup2.png"]
+    assert names == ["fig3_eta_c_cem-rssn-full.png", "fig4_dami_clothing.png", "fig4_makeup2.png"]
     for path in result.figures:
         data = path.read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 10_000
@@ -168,7 +168,7 @@ def test_report_command(built: ReportResult, grid_out: Path, tmp_path: Path) -> 
     before = built.path.read_text(encoding="utf-8")
     done = runner.invoke(app, ["report", str(grid_out)])
     assert done.exit_code == 0, done.output
-    assert "15 runs, 2 figures" in done.output
+    assert "15 runs, 3 figures" in done.output
     assert built.path.read_text(encoding="utf-8") == before  # rebuilt from the same runs: same report
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert missing.exit_code == 2

@@ -448,26 +448,28 @@ def build_report(out_dir: Path) -> ReportResult:
         lines += [f"Two-sided t-tests, {title}:", "", *table, ""]
 
     lines += ["## Fig. 4: invalid cost and GT-T, RSSN vs CEM-RSSN", "", f"Paper: {FIG4_CLAIM}", ""]
-    base_model, cem_model = FIG4_PAIRS[0]
-    pairs = _pairs(groups, base_model, cem_model)
-    if not pairs:
-        lines += [f"_No dataset has runs of both {base_model} and {cem_model}._", ""]
-    for base, cem in pairs:
-        name = f"fig4_{_slug(base.data)}" + (f"_{base.setting}" if len(pairs) > 1 else "") + ".png"
-        title = f"{model_label(base.model)} vs {model_label(cem.model)} on {dataset_label(base.data)}"
-        table, tests = comparison_table(base, cem, FIG4_METRICS)
-        figures.comparison_boxplots(
-            out_dir / name,
-            f"Fig. 4: {title} ({base.protocol})",
-            {
-                model_label(base.model): {m: [100 * v for v in base.values(m)] for m in FIG4_METRICS},
-                model_label(cem.model): {m: [100 * v for v in cem.values(m)] for m in FIG4_METRICS},
-            },
-            {m: METRIC_LABELS[m] for m in FIG4_METRICS},
-            tests,
-        )
-        written.append(out_dir / name)
-        lines += [f"### {title}", "", f"![{title}]({name})", "", *table, ""]
+    # The paper's figure is RSSN vs CEM-RSSN; the DAMI pair gets the same treatment when run.
+    all_pairs = [(pair, _pairs(groups, *pair)) for pair in FIG4_PAIRS]
+    if not any(found for _, found in all_pairs):
+        lines += [f"_No dataset has runs of both {FIG4_PAIRS[0][0]} and {FIG4_PAIRS[0][1]}._", ""]
+    for (base_model, _), pairs in all_pairs:
+        for base, cem in pairs:
+            prefix = "fig4" if base_model == FIG4_PAIRS[0][0] else f"fig4_{_slug(base_model)}"
+            name = f"{prefix}_{_slug(base.data)}" + (f"_{base.setting}" if len(pairs) > 1 else "") + ".png"
+            title = f"{model_label(base.model)} vs {model_label(cem.model)} on {dataset_label(base.data)}"
+            table, tests = comparison_table(base, cem, FIG4_METRICS)
+            figures.comparison_boxplots(
+                out_dir / name,
+                f"Fig. 4: {title} ({base.protocol})",
+                {
+                    model_label(base.model): {m: [100 * v for v in base.values(m)] for m in FIG4_METRICS},
+                    model_label(cem.model): {m: [100 * v for v in cem.values(m)] for m in FIG4_METRICS},
+                },
+                {m: METRIC_LABELS[m] for m in FIG4_METRICS},
+                tests,
+            )
+            written.append(out_dir / name)
+            lines += [f"### {title}", "", f"![{title}]({name})", "", *table, ""]
 
     lines += ["## Fig. 3: sensitivity to the cost-loss weight eta_c", "", f"Paper: {FIG3_CLAIM}", ""]
     sweeps = sweep_groups(records)
