@@ -153,9 +153,10 @@ def test_run_names_are_deterministic_and_hash_only_what_changes_results() -> Non
 
 def test_shipped_profiles_expand() -> None:
     quick = expand(load_profile("quick"), is_available=everything)
-    # makeup2: 4 RSSN-family models + DAMI; clothing: DAMI + CEM-DAMI(C); x 3 seeds; sweep 0, 0.1, 1 x 3
-    assert len(quick.runs) == (5 + 2) * 3 + 3 * 3
-    assert all(r.config.epochs == 2 and r.config.max_steps_per_epoch for r in quick.runs)
+    # makeup2: 4 RSSN-family models; clothing: DAMI + CEM-DAMI(C); x 3 seeds; sweep 1 x 3
+    # (the sweep's eta_c = 0.01 point is the main grid's run)
+    assert len(quick.runs) == (4 + 2) * 3 + 1 * 3
+    assert all(r.config.epochs == 3 and r.config.max_steps_per_epoch for r in quick.runs)
     paper = load_profile("paper")
     full = expand(paper, is_available=everything)
     assert all(r.config.epochs is None for r in full.runs)  # the documented defaults
