@@ -7,11 +7,11 @@ sees raw codes. The integer values of the enums are mhch's own and are what tens
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 from typing import Any
 
 
-class Role(str, Enum):
+class Role(StrEnum):
     CUSTOMER = "customer"
     AGENT = "agent"
 

@@ -57,6 +57,8 @@ class DamiConfig(ModelConfig):
     pos_dim: int = Field(52, gt=0)
     mode: Literal["faithful", "causal"] = "causal"
     single_branch_attention: bool = False
+    # how training keeps the utterance BiLSTM off padding (mhch.models.encoders.PackedBiLSTM)
+    encoder_training_layout: Literal["bucketed", "packed"] = "bucketed"
     use_term_frequency: bool = True
     use_pos: bool = True
     use_sentiment: bool = True
@@ -126,7 +128,13 @@ class DAMI(MHCHModel):
         self._init_embedding(embeddings)
         self.register_buffer("positions", sinusoidal_positions(config.token_slots, e), persistent=False)
         self.embedding_dropout = nn.Dropout(p)
-        self.utterance_encoder = PackedBiLSTM(word_dim, h, input_dropout=p, output_dropout=p)
+        self.utterance_encoder = PackedBiLSTM(
+            word_dim,
+            h,
+            input_dropout=p,
+            output_dropout=p,
+            training_layout=config.encoder_training_layout,
+        )
 
         # Difficulty-assisted word attention: one branch per role, u initialised to ones.
         self.agent_attention = nn.Linear(word_dim, 2 * h)

@@ -39,12 +39,16 @@ class PackedBiLSTM(nn.Module):
     input-dropout mask, like two TF ``DropoutWrapper`` cells (RSSN D17); otherwise one
     shared mask.
 
-    How padding is kept out of the computation depends on what is cheapest and exact:
-    - inference (no autograd): packed sequences;
-    - training: rows sorted by length and cut into a few buckets, each run only up to its own
-      longest row. PyTorch's packed LSTM backward on CPU is several times slower than the
-      fused (oneDNN) kernel on such buckets; outputs past a row's length are discarded.
-    Both give the same numbers up to float rounding (tested).
+    How padding is kept out of the computation (``training_layout``):
+    - inference (no autograd): always packed sequences, no step on padding;
+    - training, ``"bucketed"`` (default): rows sorted by length and cut into at most
+      ``buckets`` groups, each run only up to its own longest row through the fused (oneDNN)
+      kernel; the steps past a row's length (+40-55% over the real tokens on Clothing and
+      Makeup2 batches, against +1800% for the originals' padding) are discarded. On CPU this
+      is about twice as fast as packed training (PyTorch's packed-LSTM backward runs per step)
+      and five times faster than exact-length buckets (per-call overhead);
+    - training, ``"packed"``: packed sequences, strictly no step on padding, slower.
+    All give the same numbers up to float rounding (tested).
     """
 
     def __init__(
@@ -56,8 +60,12 @@ class PackedBiLSTM(nn.Module):
         separate_direction_inputs: bool = False,
         forget_bias: float = 1.0,
         buckets: int = 4,
+        training_layout: str = "bucketed",
     ) -> None:
         super().__init__()
+        if training_layout not in ("bucketed", "packed"):
+            raise ValueError(f"training_layout must be 'bucketed' or 'packed', got {training_layout!r}")
+        self.training_layout = training_layout
         self.hidden_size = hidden_size
         self.separate = separate_direction_inputs
         self.buckets = buckets
@@ -81,7 +89,7 @@ class PackedBiLSTM(nn.Module):
         bw_in = _reverse_padded(bw_in, run_lengths)
         if not packed:
             run = _run_padded
-        elif self.training and torch.is_grad_enabled():
+        elif self.training and torch.is_grad_enabled() and self.training_layout == "bucketed":
             run = _run_bucketed
         else:
             run = _run_packed

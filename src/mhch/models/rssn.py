@@ -67,6 +67,8 @@ class RSSNConfig(ModelConfig):
     eta_s: float = Field(0.3, ge=0.0)  # satisfaction loss weight
     sentiment_loss_weight: float = Field(0.0, ge=0.0)  # D12 option; the original has none
     word_attention_mask: bool = False  # D9 option: softmax over real tokens only
+    # how training keeps the token BiLSTM off padding (mhch.models.encoders.PackedBiLSTM)
+    encoder_training_layout: Literal["bucketed", "packed"] = "bucketed"
     utterance_vector: Literal["rssn", "cem"] = "rssn"  # "cem": CEM.py's 640-d vector (cem.md §3.1)
     mode: Literal["faithful", "causal"] = "faithful"
 
@@ -262,6 +264,7 @@ class RSSN(MHCHModel):
             input_dropout=c.dropout,
             output_dropout=c.dropout,
             separate_direction_inputs=True,
+            training_layout=c.encoder_training_layout,
         )
         _init_lstm_like_tf(self.token_encoder.forward_rnn)
         _init_lstm_like_tf(self.token_encoder.backward_rnn)
