@@ -7,6 +7,8 @@ from contextlib import contextmanager
 from enum import Enum
 from typing import Any, TypeVar
 
+from mhch.data.safe_pickle import UnsafePickleError, load_pickles
+
 _E = TypeVar("_E", bound=Enum)
 
 
@@ -49,3 +51,14 @@ def record_guard(where: str) -> Iterator[None]:
 
 
 __all__ = ["DatasetError", "check_length", "map_code", "record_guard"]
+
+
+def load_split_pickles(path: Any, count: int) -> list[object]:
+    """The ``count`` consecutive pickles of one split file, through the restricted unpickler.
+    Refused globals stay ``UnsafePickleError``; any other problem becomes a ``DatasetError``."""
+    try:
+        return load_pickles(path, count)
+    except UnsafePickleError:
+        raise
+    except ValueError as err:
+        raise DatasetError(str(err)) from None

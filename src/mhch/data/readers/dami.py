@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mhch.data.readers import DatasetError, check_length, map_code, record_guard
-from mhch.data.safe_pickle import UnsafePickleError, VocabRecord, load_pickles
+from mhch.data.readers import DatasetError, check_length, load_split_pickles, map_code, record_guard
+from mhch.data.safe_pickle import VocabRecord, load_pickles
 from mhch.data.schema import (
     FEATURE_POS,
     FEATURE_RAW_LENGTH,
@@ -72,12 +72,7 @@ def _int_list(values: object, what: str, where: str) -> list[int]:
 def read_dami_pickle(path: Path, split: str) -> list[Dialogue]:
     """Read one DAMI split file; dialogue ids are ``f"{split}_{i}"`` (the format has none)."""
     path = Path(path)
-    try:
-        objects = load_pickles(path, DAMI_OBJECT_COUNT)
-    except UnsafePickleError:
-        raise
-    except ValueError as err:
-        raise DatasetError(str(err)) from None
+    objects = load_split_pickles(path, DAMI_OBJECT_COUNT)
     with record_guard(str(path)):
         ids, roles, tf, pos, senti, raw_lengths, dia_lengths, labels = objects
         n = len(ids)

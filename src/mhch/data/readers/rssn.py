@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mhch.data.readers import DatasetError, check_length, map_code, record_guard
+from mhch.data.readers import DatasetError, check_length, load_split_pickles, map_code, record_guard
 from mhch.data.readers.dami import HANDOFF_CODES
-from mhch.data.safe_pickle import UnsafePickleError, load_pickles
 from mhch.data.schema import FEATURE_RAW_LENGTH, Dialogue, Role, Satisfaction, Sentiment, Utterance
 
 RSSN_OBJECT_COUNT = 8
@@ -34,12 +33,7 @@ def _int_list(values: object, what: str, where: str) -> list[int]:
 def read_rssn_pickle(path: Path) -> list[Dialogue]:
     """Read one RSSN split file; dialogue ids are the file's session ids."""
     path = Path(path)
-    try:
-        objects = load_pickles(path, RSSN_OBJECT_COUNT)
-    except UnsafePickleError:
-        raise
-    except ValueError as err:
-        raise DatasetError(str(err)) from None
+    objects = load_split_pickles(path, RSSN_OBJECT_COUNT)
     with record_guard(str(path)):
         n = len(objects[0])
         names = ("token lengths", "dialogue lengths", "session ids", "roles", "labels", "sentiment", "scores")
