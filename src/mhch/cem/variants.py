@@ -21,7 +21,6 @@ from pydantic import ValidationError
 
 from mhch.cem.config import CEMConfig
 from mhch.cem.module import CEM
-from mhch.data.batching import DAMI_TRUNCATION, RSSN_TRUNCATION
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, get_spec, register
 
 
@@ -45,23 +44,12 @@ class CEMDAMICConfig(CEMConfig):
     variant: Literal["c"] = "c"
 
 
-RSSN_TRAINING = TrainingDefaults(
-    lr=1.5e-3,
-    weight_decay=3e-5,
-    epochs=80,
-    batch_size=32,
-    selection_metric="macro_f1",
-    truncation=(RSSN_TRUNCATION.max_utterances, RSSN_TRUNCATION.max_tokens),
+# The backbones' documented defaults, with CEM's own batch size (paper: 32 for CEM-RSSN) and
+# selection on validation handoff Macro-F1 (cem.md D12).
+RSSN_TRAINING = get_spec("rssn").training.model_copy(
+    update={"batch_size": 32, "selection_metric": "macro_f1"}
 )
-
-DAMI_TRAINING = TrainingDefaults(
-    lr=7.5e-3,
-    weight_decay=1e-4,
-    epochs=30,
-    batch_size=128,
-    selection_metric="macro_f1",
-    truncation=(DAMI_TRUNCATION.max_utterances, DAMI_TRUNCATION.max_tokens),
-)
+DAMI_TRAINING = get_spec("dami").training.model_copy(update={"selection_metric": "macro_f1"})
 
 
 def _backbone_config(name: str, backbone: str, config: CEMConfig) -> ModelConfig:

@@ -16,7 +16,7 @@ app = typer.Typer(
 data_app = typer.Typer(help="Datasets: list, download, stats, export, synthesise.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
-# Modules that add commands to `app` / `data_app`; a missing one (not yet built) is skipped.
+# Modules that add commands to `app` / `data_app` when imported.
 COMMAND_MODULES = (
     "mhch.cli.data_commands",
     "mhch.cli.synth_command",
@@ -26,11 +26,7 @@ COMMAND_MODULES = (
 )
 
 for _module in COMMAND_MODULES:
-    try:
-        importlib.import_module(_module)
-    except ModuleNotFoundError as _err:
-        if _err.name != _module:
-            raise
+    importlib.import_module(_module)
 
 
 @app.callback()

@@ -76,11 +76,7 @@ def _load_builtin() -> None:
     import importlib
 
     for module in ("mhch.models.dami", "mhch.models.rssn", "mhch.models.logreg", "mhch.cem.variants"):
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as err:  # a module not written yet must not break the others
-            if err.name != module:
-                raise
+        importlib.import_module(module)
 
 
 def get_spec(name: str) -> ModelSpec:
