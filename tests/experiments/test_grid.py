@@ -65,6 +65,29 @@ def test_expansion_follows_restrict_and_dedupes_the_default_eta_c() -> None:
     assert first.model_params == {"rnn_dim": 8}
 
 
+def test_main_grid_runs_fold_and_seed_outermost() -> None:
+    text = GRID.replace("seeds = [3]", "seeds = [3, 4]")
+    runs = expand(parse_grid(text, "t.toml"), is_available=everything).runs
+    main = [r.config for r in runs if not r.in_sweep]
+    blocks = [(c.fold, c.seed) for c in main]
+    # every model of (fold 0, seed 3) before any run of seed 4, and seed 4 before fold 1
+    assert blocks == sorted(blocks)
+    assert [c.model for c in main[:4]] == ["rssn", "cem-rssn-full", "dami", "dami"]
+
+
+def test_sweep_seeds_limit_the_sweep_and_follow_narrowing() -> None:
+    # [sweep] is the last table of GRID
+    text = GRID.replace("seeds = [3]", "seeds = [3, 4]").rstrip() + "\nseeds = [4]\n"
+    spec = parse_grid(text, "t.toml")
+    sweep = [r.config for r in expand(spec, is_available=everything).runs if r.in_sweep]
+    assert {c.seed for c in sweep} == {4} and len(sweep) == 4  # eta_c 0 and 1 x 2 folds
+    narrowed = expand(spec.narrowed(seeds=[3]), is_available=everything)
+    assert not [r for r in narrowed.runs if r.in_sweep]
+    assert any("sweep skipped: none of its seeds [4]" in n for n in narrowed.notes)
+    with pytest.raises(GridError, match=r"sweep.seeds \[7\] are not among grid.seeds"):
+        parse_grid(text.replace("seeds = [4]\n", "seeds = [7]\n"), "t.toml")
+
+
 def test_missing_dataset_is_replaced_by_the_fallback_everywhere() -> None:
     text = GRID.replace("seeds = [3]", 'seeds = [3]\nfallback_dataset = "synth"')
     exp = expand(parse_grid(text, "t.toml"), is_available=lambda name: name != "makeup2")

@@ -29,6 +29,7 @@ Schema (every table but ``[grid]`` is optional)::
     param = "eta_c"                     # default
     values = [0.0, 0.1, 1.0]
     datasets = ["makeup2"]              # default: every dataset the model runs on
+    seeds = [0]                         # default: the grid's seeds (--seeds narrows both)
 
 Each run's directory name is derived from its config alone (see :func:`run_name`), so the
 same cell always maps to the same directory and a finished run is found again.
@@ -105,6 +106,8 @@ class SweepSection(_Strict):
     param: str = "eta_c"
     values: list[float] = Field(min_length=1)
     datasets: list[str] | None = None
+    # A sweep is often run with fewer seeds than the main grid; None: the grid's seeds.
+    seeds: list[int] | None = Field(None, min_length=1)
 
 
 class GridSpec(_Strict):
@@ -124,6 +127,10 @@ class GridSpec(_Strict):
         unknown = sorted(set(self.overrides) - set(OVERRIDABLE))
         if unknown:
             raise ValueError(f"overrides: {unknown} cannot be set here; allowed: {', '.join(OVERRIDABLE)}")
+        if self.sweep is not None and self.sweep.seeds is not None:
+            stray = sorted(set(self.sweep.seeds) - set(self.grid.seeds))
+            if stray:
+                raise ValueError(f"sweep.seeds {stray} are not among grid.seeds {self.grid.seeds}")
         return self
 
     @property
@@ -342,7 +349,8 @@ def expand(
     is_available: Callable[[str], bool] | None = None,
     original_split: Callable[[str], bool] | None = None,
 ) -> Expansion:
-    """Every run of the grid, main grid first, then the sweep; identical cells once.
+    """Every run of the grid, main grid first (fold and seed outermost), then the sweep;
+    identical cells once.
 
     ``is_available`` / ``original_split`` replace the file checks under ``data_dir`` (tests).
     A dataset with its original split gets only the first fold: every fold would train on
@@ -396,9 +404,9 @@ def expand(
     runs: list[GridRun] = []
     seen: set[str] = set()
 
-    def add(model: str, data: str, params: dict, in_sweep: bool) -> None:
+    def add(model: str, data: str, params: dict, in_sweep: bool, seeds: Sequence[int]) -> None:
         for fold in g.folds[:1] if data in single_fold else g.folds:
-            for seed in g.seeds:
+            for seed in seeds:
                 config = _make_config(spec, model, data, fold, seed, params, data_dir)
                 name = run_name(config)
                 if name not in seen:
@@ -408,7 +416,10 @@ def expand(
     for data in datasets:
         for model in g.models:
             if runs_on(model, data):
-                add(model, data, spec.params.get(model, {}), in_sweep=False)
+                add(model, data, spec.params.get(model, {}), in_sweep=False, seeds=g.seeds)
+    # Fold and seed outermost: a grid stopped part-way holds whole (fold, seed) blocks of
+    # every model, the pairs a comparison needs, not every seed of the first models only.
+    runs.sort(key=lambda run: (run.config.fold, run.config.seed))
 
     sweep = spec.sweep
     if sweep is not None:
@@ -423,8 +434,13 @@ def expand(
             ]
             if not targets:
                 notes.append(f"sweep skipped: none of its datasets {sorted(wanted or [])} is in the grid")
+            # --seeds narrows the sweep too: only the sweep's seeds the grid still has.
+            seeds = g.seeds if sweep.seeds is None else [s for s in g.seeds if s in sweep.seeds]
+            if not seeds:
+                notes.append(f"sweep skipped: none of its seeds {sweep.seeds} is among {g.seeds}")
+                targets = []
             for data in targets:
                 for value in sweep.values:
                     params = spec.params.get(sweep.model, {}) | {sweep.param: value}
-                    add(sweep.model, data, params, in_sweep=True)
+                    add(sweep.model, data, params, in_sweep=True, seeds=seeds)
     return Expansion(runs=runs, datasets=datasets, notes=notes)
