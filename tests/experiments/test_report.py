@@ -150,6 +150,19 @@ def test_runs_in_different_settings_are_not_pooled(tmp_path: Path) -> None:
     assert sorted(r[11] for r in rows) == ["20.0", "60.0"]
 
 
+def test_settings_table_flags_a_reduced_epoch_budget(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    write_run(out, "rssn", "makeup2", 0, {"f1": 0.2}, epochs=40)
+    write_run(out, "cem-rssn-full", "makeup2", 0, {"f1": 0.3}, epochs=80, params={"pre_epochs": 10})
+    report = build_report(out).path.read_text(encoding="utf-8")
+    settings = report.split("## Training settings", 1)[1].split("## All runs", 1)[0]
+    rssn = _cells(_row(settings, "RSSN", "Makeup2"))
+    assert rssn[3:10] == ["1", "**40** (documented 80)", "16", "0.001", "0", "all", "0.5"]
+    assert rssn[10] == "–"
+    cem = _cells(_row(settings, "CEM-RSSN(full)", "Makeup2"))
+    assert cem[4] == "80" and cem[10] == "pre_epochs=10"
+
+
 def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:
     make_run = write_run
     out = tmp_path / "out"

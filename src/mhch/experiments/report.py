@@ -9,7 +9,9 @@ and writes OUT/report.md plus PNG figures:
 - Fig. 4: box plots of IC and GT-I/II/III for RSSN vs CEM-RSSN(full) with two-sided t-tests
   (Student, Welch, paired by fold and seed);
 - Fig. 3: the eta_c sweep of a CEM model (F1, GT-I, IC);
-- every other dataset (synth, a user's file) in one plain table, and a list of all runs.
+- every other dataset (synth, a user's file) in one plain table, and a list of all runs;
+- the training settings of every group, beside each model's documented epochs, so a run
+  at a reduced budget says so in the report itself.
 
 Runs are grouped by model, dataset and "setting" (every config field that changes a result,
 except fold, seed and eta_c), so runs of different grids in one directory never pool.
@@ -56,6 +58,8 @@ FIG3_METRICS: tuple[str, ...] = ("f1", "gt_1", "ic")
 OTHER_METRICS: tuple[str, ...] = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
 # Fields of config.json that say where or how a run went, not what it computed.
 NOT_SETTING = ("model", "data", "fold", "seed", "data_dir", "device")
+# The training fields the settings table shows (model_params get a column of their own).
+TRAINING_FIELDS = ("epochs", "batch_size", "lr", "weight_decay", "max_steps_per_epoch", "threshold")
 
 
 class ReportError(ValueError):
@@ -74,6 +78,7 @@ class RunRecord:
     protocol: str
     preset: str
     metrics: dict[str, float]
+    training: dict[str, Any] = field(default_factory=dict)  # TRAINING_FIELDS + model_params
 
     @property
     def key(self) -> tuple[int, int]:
@@ -154,6 +159,8 @@ def load_runs(out_dir: Path) -> LoadedRuns:
                 protocol=str(meta.get("protocol", "unknown protocol")),
                 preset=_preset(config, meta),
                 metrics={k: float(v) for k, v in metrics.items() if isinstance(v, int | float)},
+                training={k: config.get(k) for k in TRAINING_FIELDS}
+                | {"model_params": config.get("model_params") or {}},
             )
         except (OSError, ValueError, KeyError, TypeError) as err:
             loaded.problems.append(f"{run_dir.name}: unreadable run directory ({err}); left out")
@@ -521,6 +528,7 @@ def build_report(out_dir: Path) -> ReportResult:
         ]
         lines += [*_table(header, rows), ""]
 
+    lines += ["## Training settings", "", *_settings_table(groups), ""]
     lines += ["## All runs", "", *_runs_table(records), ""]
     path = out_dir / REPORT_FILE
     _write_text(path, "\n".join(lines))
@@ -542,6 +550,45 @@ def _protocol_notes(groups: Sequence[Group]) -> list[str]:
             "numbers are a reference, not a target these runs can be expected to hit.",
         ]
     return notes
+
+
+def _documented_epochs(model: str) -> int | None:
+    from mhch.models.registry import get_spec
+
+    try:
+        return get_spec(model).training.epochs
+    except KeyError:  # a model this installation does not know: show the runs' value alone
+        return None
+
+
+def _settings_table(groups: Sequence[Group]) -> list[str]:
+    """One row per (model, dataset, setting): what the runs were trained with."""
+    header = ["Model", "Data", "Setting", "n", "Epochs", "Batch", "LR", "L2", "Steps/epoch", "Threshold"]
+    header.append("Model params (non-default; eta_c per run)")
+    rows = []
+    for g in sorted(groups, key=lambda g: (g.data, _model_order([g.model]), g.model, g.setting)):
+        t = g.runs[0].training
+        epochs = t.get("epochs")
+        documented = _documented_epochs(g.model)
+        if epochs is None or documented is None or epochs == documented:
+            epochs_cell = "default" if epochs is None else str(epochs)
+        else:
+            epochs_cell = f"**{epochs}** (documented {documented})"
+        params = {k: v for k, v in (t.get("model_params") or {}).items() if k != "eta_c"}
+        rows.append(
+            [
+                model_label(g.model),
+                dataset_label(g.data),
+                f"`{g.setting}`",
+                str(len(g.runs)),
+                epochs_cell,
+                *(("default" if t.get(k) is None else f"{t[k]:g}") for k in TRAINING_FIELDS[1:4]),
+                "all" if t.get("max_steps_per_epoch") is None else str(t["max_steps_per_epoch"]),
+                "–" if t.get("threshold") is None else f"{t['threshold']:g}",
+                ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(params.items())) or "–",
+            ]
+        )
+    return _table(header, rows)
 
 
 def _runs_table(records: Sequence[RunRecord]) -> list[str]:
