@@ -88,6 +88,20 @@ def test_sweep_seeds_limit_the_sweep_and_follow_narrowing() -> None:
         parse_grid(text.replace("seeds = [4]\n", "seeds = [7]\n"), "t.toml")
 
 
+def test_model_overrides_apply_to_one_model_and_win_over_overrides() -> None:
+    text = GRID + "\n[model_overrides.dami]\nbatch_size = 4\nmax_steps_per_epoch = 9\n"
+    runs = expand(parse_grid(text, "t.toml"), is_available=everything).runs
+    by_model = {r.config.model: r.config for r in runs if not r.in_sweep}
+    assert (by_model["dami"].batch_size, by_model["dami"].max_steps_per_epoch) == (4, 9)
+    assert (by_model["rssn"].batch_size, by_model["rssn"].max_steps_per_epoch) == (None, 2)
+    # a different training setting is a different run directory
+    assert len({r.name for r in runs}) == len(runs)
+    with pytest.raises(GridError, match=r"model_overrides.dami: \['seed'\] cannot be set"):
+        parse_grid(GRID + "\n[model_overrides.dami]\nseed = 1\n", "t.toml")
+    with pytest.raises(GridError, match=r"\[model_overrides.dam\]: unknown model 'dam'"):
+        expand(parse_grid(GRID + "\n[model_overrides.dam]\nepochs = 1\n", "t.toml"), is_available=everything)
+
+
 def test_missing_dataset_is_replaced_by_the_fallback_everywhere() -> None:
     text = GRID.replace("seeds = [3]", 'seeds = [3]\nfallback_dataset = "synth"')
     exp = expand(parse_grid(text, "t.toml"), is_available=lambda name: name != "makeup2")

@@ -21,6 +21,9 @@ Schema (every table but ``[grid]`` is optional)::
     batch_size = 16
     max_steps_per_epoch = 10
 
+    [model_overrides.rssn]              # RunConfig fields for one model's runs (win over
+    batch_size = 32                     # [overrides])
+
     [params.rssn]                       # model parameters, validated by the model's config
     hidden = 16
 
@@ -116,6 +119,7 @@ class GridSpec(_Strict):
     grid: GridSection
     restrict: dict[str, list[str]] = Field(default_factory=dict)
     overrides: dict[str, Any] = Field(default_factory=dict)
+    model_overrides: dict[str, dict[str, Any]] = Field(default_factory=dict)
     params: dict[str, dict[str, Any]] = Field(default_factory=dict)
     sweep: SweepSection | None = None
     source: str = "<grid>"
@@ -124,9 +128,13 @@ class GridSpec(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> GridSpec:
-        unknown = sorted(set(self.overrides) - set(OVERRIDABLE))
-        if unknown:
-            raise ValueError(f"overrides: {unknown} cannot be set here; allowed: {', '.join(OVERRIDABLE)}")
+        tables = {"overrides": self.overrides} | {
+            f"model_overrides.{model}": fields for model, fields in self.model_overrides.items()
+        }
+        for table, fields in tables.items():
+            unknown = sorted(set(fields) - set(OVERRIDABLE))
+            if unknown:
+                raise ValueError(f"{table}: {unknown} cannot be set here; allowed: {', '.join(OVERRIDABLE)}")
         if self.sweep is not None and self.sweep.seeds is not None:
             stray = sorted(set(self.sweep.seeds) - set(self.grid.seeds))
             if stray:
@@ -318,7 +326,7 @@ def _make_config(spec: GridSpec, model: str, data: str, fold: int, seed: int, pa
             fold=fold,
             n_folds=spec.grid.n_folds,
             seed=seed,
-            **spec.overrides,
+            **(spec.overrides | spec.model_overrides.get(model, {})),
         )
     except ValidationError as err:
         raise GridError(f"{spec.source}: run {model} on {data}: {_describe(err)}") from None
@@ -328,6 +336,13 @@ def _check_models(spec: GridSpec) -> None:
     """Unknown model names and invalid model params fail here, before anything runs."""
     from mhch.models.registry import get_spec
 
+    # A typo in a per-model table would otherwise be ignored without a word.
+    for table, models in (("params", spec.params), ("model_overrides", spec.model_overrides)):
+        for model in models:
+            try:
+                get_spec(model)
+            except KeyError as err:
+                raise GridError(f"{spec.source}: [{table}.{model}]: {err.args[0]}") from None
     for model in spec.grid.models:
         try:
             config_cls = get_spec(model).config_cls
