@@ -122,6 +122,17 @@ def test_ic_table_and_ttests_match_scipy(built: ReportResult) -> None:
     assert _cells(_row(fig4, "GT-II"))[4:7] == ["n/a", "n/a", "n/a"]
 
 
+def test_every_cem_rssn_variant_run_gets_t_tests_against_rssn(built: ReportResult) -> None:
+    report = built.path.read_text(encoding="utf-8")
+    section = report.split("## Table 3")[1].split("## Table 4")[0]
+    # only CEM-RSSN(full) ran in the fixture: one table, with IC and Mac.F1 beside Table 3's metrics
+    assert section.count("Two-sided t-tests, RSSN vs") == 1
+    tests = section.split("Two-sided t-tests, RSSN vs CEM-RSSN(full) on Makeup2:")[1]
+    student = scipy_stats.ttest_ind([60, 62, 67], [50, 55, 52], equal_var=True)
+    assert _cells(_row(tests, "IC"))[4] == f"t = {student.statistic:.2f}, p = {student.pvalue:.3f}"
+    assert _cells(_row(tests, "Mac.F1"))[1:3] == ["50.0 ± 0.0", "50.0 ± 0.0"]
+
+
 def test_figures_are_written_as_png(built: ReportResult, grid_out: Path) -> None:
     result = built
     names = sorted(p.name for p in result.figures)

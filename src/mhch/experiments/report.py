@@ -5,6 +5,7 @@ and writes OUT/report.md plus PNG figures:
 
 - Table 1 (Clothing | Makeup1), Table 3 (Clothes | Makeup2): F1, Mac.F1, GT-I/II/III as
   mean +- standard deviation over folds and seeds, the paper's number on the next row;
+- t-tests of each CEM-RSSN variant against RSSN (F1, Mac.F1, GT-I/II/III, IC);
 - Table 4: IC of DAMI vs CEM-DAMI(C), with t-tests;
 - Fig. 4: box plots of IC and GT-I/II/III for RSSN vs CEM-RSSN(full) with two-sided t-tests
   (Student, Welch, paired by fold and seed);
@@ -55,6 +56,8 @@ CONFIG, META, METRICS = "config.json", "meta.json", "metrics.json"
 FIG4_PAIRS: tuple[tuple[str, str], ...] = (("rssn", "cem-rssn-full"), ("dami", "cem-dami-c"))
 FIG4_METRICS: tuple[str, ...] = ("ic", "gt_1", "gt_2", "gt_3")
 FIG3_METRICS: tuple[str, ...] = ("f1", "gt_1", "ic")
+RSSN_VARIANTS: tuple[str, ...] = ("cem-rssn-u", "cem-rssn-c", "cem-rssn-full")
+VARIANT_METRICS: tuple[str, ...] = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic")
 OTHER_METRICS: tuple[str, ...] = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
 # Fields of config.json that say where or how a run went, not what it computed.
 NOT_SETTING = ("model", "data", "fold", "seed", "data_dir", "device")
@@ -246,6 +249,13 @@ def _model_order(models: Iterable[str], table: PaperTable | None = None) -> list
     known = [name for name, _ in table.rows.values() if name] if table else []
     models = set(models)
     return [m for m in known if m in models] + sorted(models - set(known))
+
+
+def _model_rank(groups: Sequence[Group]) -> dict[str, int]:
+    """Row order outside the paper's tables: the paper's model order, then the rest by name."""
+    known = [name for table in (TABLE3, TABLE1) for name, _ in table.rows.values() if name]
+    order = list(dict.fromkeys(known)) + sorted({g.model for g in groups} - set(known))
+    return {model: i for i, model in enumerate(order)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,6 +458,13 @@ def build_report(out_dir: Path) -> ReportResult:
 
     lines += ["## Table 1: " + TABLE1.title, "", *accuracy_table(TABLE1, groups), ""]
     lines += ["## Table 3: " + TABLE3.title, "", *accuracy_table(TABLE3, groups), ""]
+    # Table 3 has no IC column; every variant gets its t-tests against RSSN here (Fig. 4 below
+    # repeats CEM-RSSN(full), the paper's pair, with its figure).
+    for variant in RSSN_VARIANTS:
+        for base, cem in _pairs(groups, "rssn", variant):
+            title = f"{model_label(base.model)} vs {model_label(cem.model)} on {dataset_label(base.data)}"
+            table, _ = comparison_table(base, cem, VARIANT_METRICS)
+            lines += [f"Two-sided t-tests, {title}:", "", *table, ""]
     lines += ["## Table 4: IC of DAMI and CEM-DAMI(C)", "", *ic_table(groups), ""]
     for base, cem in _pairs(groups, "dami", "cem-dami-c"):
         title = f"{model_label(base.model)} vs {model_label(cem.model)} on {dataset_label(base.data)}"
@@ -521,10 +538,11 @@ def build_report(out_dir: Path) -> ReportResult:
             "n",
             *(METRIC_LABELS.get(m, m.upper()) for m in OTHER_METRICS),
         ]
+        rank = _model_rank(other)
         rows = [
             [dataset_label(g.data), _label(g, other), g.preset, g.protocol, str(len(g.runs))]
             + [fmt(g.summary(m)) for m in OTHER_METRICS]
-            for g in sorted(other, key=lambda g: (g.data, _model_order([g.model]), g.setting))
+            for g in sorted(other, key=lambda g: (g.data, rank[g.model], g.setting))
         ]
         lines += [*_table(header, rows), ""]
 
@@ -566,7 +584,8 @@ def _settings_table(groups: Sequence[Group]) -> list[str]:
     header = ["Model", "Data", "Setting", "n", "Epochs", "Batch", "LR", "L2", "Steps/epoch", "Threshold"]
     header.append("Model params (non-default; eta_c per run)")
     rows = []
-    for g in sorted(groups, key=lambda g: (g.data, _model_order([g.model]), g.model, g.setting)):
+    rank = _model_rank(groups)
+    for g in sorted(groups, key=lambda g: (g.data, rank[g.model], g.setting)):
         t = g.runs[0].training
         epochs = t.get("epochs")
         documented = _documented_epochs(g.model)
