@@ -89,6 +89,11 @@ def test_report_holds_the_numbers_of_the_runs(local_out: Path) -> None:
         row = next(line for line in report.splitlines() if line.startswith(f"| tiny.jsonl | {label} |"))
         assert f"| 2 | {mean:.1f}" in row
 
+    # CEM records its backbone's mode, so the report labels both rows with it.
+    metas = [json.loads((run / "meta.json").read_text()) for run in (local_out / "runs").iterdir()]
+    assert {m["model_mode"] for m in metas} == {"faithful"}
+    assert "| tiny.jsonl | CEM-RSSN(full) | paper preset, faithful |" in report
+
     # Fig. 4 table: RSSN vs CEM-RSSN(full), IC means from the runs.
     ic = {
         model: [100 * m["ic"] for n, m in runs.items() if n.startswith(f"{model}-tiny")]

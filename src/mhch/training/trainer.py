@@ -200,13 +200,27 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
     )
 
 
-def _meta(config: RunConfig, data: PreparedData, model_config: ModelConfig, selection_metric: str) -> dict:
+def _model_mode(model_config: ModelConfig, model: torch.nn.Module) -> str | None:
+    """The model's mode; a wrapper without one of its own (CEM) has its backbone's."""
+    mode = getattr(model_config, "mode", None)
+    if mode is None:
+        mode = getattr(getattr(getattr(model, "backbone", None), "config", None), "mode", None)
+    return mode
+
+
+def _meta(
+    config: RunConfig,
+    data: PreparedData,
+    model_config: ModelConfig,
+    model_mode: str | None,
+    selection_metric: str,
+) -> dict:
     truncation = config.training_defaults().truncation_limits()
     split = data.split
     return {
         "seed": config.seed,
         "model": config.model,
-        "model_mode": getattr(model_config, "mode", None),
+        "model_mode": model_mode,
         "model_preset": getattr(model_config, "preset", None),
         "model_config": _json_roundtrip(model_config.model_dump(mode="json")),
         "data": data.dataset_name,
@@ -348,7 +362,8 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
                     f"{saved_meta.get('data_fingerprint')} -> {data.fingerprint}); refusing to resume"
                 )
         else:
-            write_json_atomic(meta_path, _meta(config, data, model_config, selection_metric))
+            mode = _model_mode(model_config, model)
+            write_json_atomic(meta_path, _meta(config, data, model_config, mode, selection_metric))
         if not (run_dir / CONFIG).exists():
             write_json_atomic(run_dir / CONFIG, _config_dict(config))
         if data.vocab is not None and not (run_dir / VOCAB).exists():
