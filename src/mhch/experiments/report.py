@@ -245,16 +245,16 @@ def _label(group: Group, groups: Sequence[Group]) -> str:
     return f"{label} [{group.setting}]" if len(same) > 1 else label
 
 
-def _model_order(models: Iterable[str], table: PaperTable | None = None) -> list[str]:
-    known = [name for name, _ in table.rows.values() if name] if table else []
+def _model_order(models: Iterable[str], *tables: PaperTable) -> list[str]:
+    """The models in the tables' row order (first table first), then the rest by name."""
+    known = list(dict.fromkeys(name for table in tables for name, _ in table.rows.values() if name))
     models = set(models)
     return [m for m in known if m in models] + sorted(models - set(known))
 
 
 def _model_rank(groups: Sequence[Group]) -> dict[str, int]:
     """Row order outside the paper's tables: the paper's model order, then the rest by name."""
-    known = [name for table in (TABLE3, TABLE1) for name, _ in table.rows.values() if name]
-    order = list(dict.fromkeys(known)) + sorted({g.model for g in groups} - set(known))
+    order = _model_order((g.model for g in groups), TABLE3, TABLE1)
     return {model: i for i, model in enumerate(order)}
 
 
@@ -373,7 +373,7 @@ def ic_table(groups: Sequence[Group]) -> list[str]:
     for d in TABLE4_DATASETS:
         header += [f"{dataset_label(d)} n", f"{dataset_label(d)} IC"]
     rows = []
-    models = _model_order((g.model for g in mine), None)
+    models = _model_order(g.model for g in mine)
     models = [m for m in TABLE4_IC if m in models] + [m for m in models if m not in TABLE4_IC]
     for model in models:
         model_groups = [g for g in mine if g.model == model]
