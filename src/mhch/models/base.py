@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from mhch.data.batching import IGNORE, Batch
+from mhch.data.batching import IGNORE, NO_TRUNCATION, Batch, Truncation
 
 LOG_EPS = 1e-9  # the originals' log(p + 1e-9)
 MASK_FILL = -(2.0**32 - 1)  # the originals' finite "minus infinity": fully masked rows stay uniform
@@ -80,11 +81,28 @@ def masked_softmax(scores: torch.Tensor, keep: torch.Tensor, dim: int = -1) -> t
 class MHCHModel(torch.nn.Module):
     """Base class: ``forward(batch) -> ModelOutput`` and ``loss(output, batch) -> LossTerms``.
 
-    ``is_causal`` is True when the handoff output (and any user state) at utterance t
-    depends only on utterances 1..t; only such models may be served live.
+    The contract every caller (trainer, predictor, report) relies on, so none of them probes:
+    - ``is_causal``: True when the handoff output (and any user state) at utterance t depends
+      only on utterances 1..t; only such models may be served live.
+    - ``truncation``: how batches for this model must be collated, derived from the model's
+      own config (the one home of a model's utterance/token limits).
+    - ``describe()``: what configuration produced this model's outputs, for run records:
+      always ``mode`` ("faithful" / "causal", None where the model has no such switch),
+      plus whatever the model adds (a CEM model its ``preset`` and ``variant``).
+    - ``on_epoch_start(epoch)``: called by the trainer before each epoch (1-based).
     """
 
     is_causal: bool = False
+
+    @property
+    def truncation(self) -> Truncation:
+        return NO_TRUNCATION
+
+    def describe(self) -> dict[str, Any]:
+        return {"mode": None}
+
+    def on_epoch_start(self, epoch: int) -> None:
+        """No-op by default; CEM switches between its pretraining and main phases here."""
 
     def forward(self, batch: Batch) -> ModelOutput:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -92,3 +110,28 @@ class MHCHModel(torch.nn.Module):
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
         h = handoff_nll(output.handoff_probs, batch)
         return LossTerms(total=h, parts={"handoff": float(h.detach())})
+
+
+@runtime_checkable
+class StreamingModel(Protocol):
+    """A model that scores a live conversation one utterance at a time.
+
+    ``stream_step(state, utterance)`` takes the state from ``init_stream()`` (or the previous
+    step) and a one-utterance batch collated with the model's ``truncation``; it returns the
+    output for that utterance ([1, 1, ...] grids) and the new state, leaving the old state
+    untouched. Its output equals the offline forward's at that position (tested per model).
+    """
+
+    is_causal: bool
+
+    @property
+    def truncation(self) -> Truncation: ...
+
+    def init_stream(self) -> Any: ...
+
+    def stream_step(self, state: Any, utterance: Batch) -> tuple[ModelOutput, Any]: ...
+
+
+def is_streaming(model: torch.nn.Module) -> bool:
+    """True for a model that implements the :class:`StreamingModel` protocol."""
+    return isinstance(model, StreamingModel)
