@@ -22,7 +22,7 @@ from mhch.cem.config import CEMConfig, CEMSettings
 from mhch.cem.cost import cost_loss, cost_pretrain_loss
 from mhch.cem.handoff_loss import handoff_loss
 from mhch.cem.user_state import MissingUserNetworkError, RunningUserState, compute_user_state
-from mhch.data.batching import Batch
+from mhch.data.batching import Batch, Truncation
 from mhch.models.base import LossTerms, MHCHModel, ModelOutput, satisfaction_nll
 
 
@@ -55,8 +55,20 @@ class CEM(MHCHModel):
         return self.settings.preset
 
     def describe(self) -> dict[str, Any]:
-        """What produced this model's results: preset, variant and every resolved switch."""
-        return {**self.settings.describe(), "us_slots": self.slots, "causal": self.is_causal}
+        """What produced this model's results: the backbone's mode, preset, variant and every
+        resolved switch."""
+        backbone = self.backbone.describe()
+        return {
+            **self.settings.describe(),
+            "mode": backbone.get("mode"),
+            "backbone": backbone,
+            "us_slots": self.slots,
+            "causal": self.is_causal,
+        }
+
+    @property
+    def truncation(self) -> Truncation:
+        return self.backbone.truncation
 
     @property
     def is_causal(self) -> bool:  # type: ignore[override]

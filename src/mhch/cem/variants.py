@@ -93,6 +93,7 @@ def _register(
             config_cls=config_cls,
             build=_builder(name, backbone),
             training=training,
+            backbone=backbone,
         )
     )
 

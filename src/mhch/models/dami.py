@@ -30,7 +30,7 @@ the same way, so the layer sizes never change.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ from pydantic import Field
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
-from mhch.data.batching import DAMI_TRUNCATION, Batch
+from mhch.data.batching import DAMI_TRUNCATION, Batch, Truncation
 from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
 from mhch.models.encoders import PackedBiLSTM, dropout_real, init_lstm_tf_style
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
@@ -422,6 +422,14 @@ class DAMI(MHCHModel):
             lstm_state=lstm_state,
         )
         return output, new_state
+
+    @property
+    def truncation(self) -> Truncation:
+        """How batches for this model must be collated (the original's 30 x 50 by default)."""
+        return Truncation(max_utterances=self.config.slots, max_tokens=self.config.token_slots)
+
+    def describe(self) -> dict[str, Any]:
+        return {"mode": self.config.mode}
 
     def _require_causal(self) -> None:
         if not self.is_causal:

@@ -59,6 +59,11 @@ class ModelSpec:
     config_cls: type[ModelConfig]
     build: Callable[[ModelConfig, DataInfo], MHCHModel]
     training: TrainingDefaults
+    backbone: str | None = None  # the wrapped model's name for a CEM model, else None
+
+    @property
+    def is_cem(self) -> bool:
+        return self.backbone is not None
 
 
 _REGISTRY: dict[str, ModelSpec] = {}

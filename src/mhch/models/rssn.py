@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -297,6 +297,9 @@ class RSSN(MHCHModel):
     def truncation(self) -> Truncation:
         """How batches for this model must be collated (the original's 50 × 64 by default)."""
         return Truncation(max_utterances=self.config.slots, max_tokens=self.config.token_slots)
+
+    def describe(self) -> dict[str, Any]:
+        return {"mode": self.config.mode, "utterance_vector": self.config.utterance_vector}
 
     # ----------------------------------------------------------------- offline
 
