@@ -42,6 +42,10 @@ class TinyCausalModel(MHCHModel):
         self.user = nn.Linear(dim, 3)
         self.dim = dim
 
+    @property
+    def truncation(self) -> Truncation:
+        return TRUNCATION
+
     def _flat(self, batch: Batch) -> torch.Tensor:
         x = self.tokens(batch.token_ids) + self.role(batch.is_customer[batch.mask].long())
         if batch.term_frequency is not None:  # uses a DAMI feature so features must flow through
@@ -73,6 +77,9 @@ class TinyCausalModel(MHCHModel):
 
 class FutureLeakingModel(TinyCausalModel):
     is_causal = False
+
+    def describe(self) -> dict[str, Any]:
+        return {"mode": "faithful"}
 
     def init_stream(self) -> torch.Tensor:
         raise NotImplementedError("faithful mode is not causal; train with mode=causal to serve live")

@@ -72,7 +72,6 @@ def test_streaming_does_constant_work_per_utterance(tiny_run: TinyRun) -> None:
 def test_non_causal_model_is_refused_with_an_explanation(tiny_run: TinyRun, tmp_path: Path) -> None:
     vocab = tiny_run.run.vocab
     run = make_loaded_run(FutureLeakingModel(len(vocab)), vocab, tiny_run.run.data_info, tmp_path)
-    run.config = run.config.model_copy(update={"model_params": {"mode": "faithful"}})
     with pytest.raises(NotServableError, match=r"mode 'faithful'.*not causal.*mode=causal"):
         HandoffPredictor(run)
     # Offline batch prediction of the same model is fine.

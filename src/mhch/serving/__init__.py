@@ -1,6 +1,8 @@
 """Live handoff decisions: the streaming HandoffPredictor, threshold choice, the HTTP app."""
 
-from mhch.serving.predictor import HandoffPredictor, UtteranceDecision, predict_dialogues
+from mhch.serving.batch import predict_dialogues
+from mhch.serving.decisions import UtteranceDecision
+from mhch.serving.predictor import HandoffPredictor
 from mhch.serving.threshold import ThresholdChoice, choose_threshold
 
 __all__ = [

@@ -19,14 +19,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mhch.serving.predictor import (
+from mhch.serving.decisions import UtteranceDecision
+from mhch.serving.errors import (
     ConversationLimitError,
-    HandoffPredictor,
     InvalidUtteranceError,
     NotServableError,
     UnknownConversationError,
-    UtteranceDecision,
 )
+from mhch.serving.predictor import HandoffPredictor
 from mhch.serving.schemas import (
     CONVERSATION_ID_PATTERN,
     ConversationOut,

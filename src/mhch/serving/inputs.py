@@ -1,0 +1,123 @@
+"""Checking live input against what a run was trained on, and preparing it for the model.
+
+A raw-text run (one with a vocabulary) takes ``text`` only and computes token ids and
+features itself; a token-id run takes ``token_ids`` inside its vocabulary plus every
+per-utterance feature it was trained with. Anything else is an :class:`InvalidUtteranceError`
+that says what to send instead.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY, Role, Utterance
+from mhch.models.registry import DataInfo
+from mhch.serving.errors import InvalidUtteranceError
+
+if TYPE_CHECKING:
+    from mhch.text.vocab import Vocabulary
+
+
+def required_features(data_info: DataInfo) -> list[str]:
+    """The per-utterance features a token-id run was trained with, in a fixed order."""
+    return [
+        name
+        for name, flag in (
+            (FEATURE_TERM_FREQUENCY, data_info.has_term_frequency),
+            (FEATURE_POS, data_info.has_pos),
+            (FEATURE_SENTIMENT_SCORE, data_info.has_sentiment_score),
+        )
+        if flag
+    ]
+
+
+class UtteranceChecker:
+    """Turns one request utterance into a model-ready :class:`Utterance`, or refuses it."""
+
+    def __init__(self, vocab: Vocabulary | None, data_info: DataInfo) -> None:
+        self.vocab = vocab
+        self.vocab_size = int(data_info.vocab_size)
+        self.pos_vocab_size = int(data_info.pos_vocab_size)
+        self.required = required_features(data_info)
+
+    def make_utterance(
+        self,
+        role: Role | str,
+        text: str | None = None,
+        token_ids: Sequence[int] | None = None,
+        features: Mapping[str, Any] | None = None,
+    ) -> Utterance:
+        """Check one input utterance against what the model was trained on and prepare it."""
+        try:
+            role = Role(role)
+        except ValueError:
+            raise InvalidUtteranceError(f"role must be 'customer' or 'agent', got {role!r}") from None
+        if self.vocab is not None:
+            if text is None:
+                raise InvalidUtteranceError("this model was trained on raw text: send 'text'")
+            if token_ids is not None or features:
+                raise InvalidUtteranceError(
+                    "this model was trained on raw text: send 'text' only (token ids and features "
+                    "are computed from it)"
+                )
+            # Imported here: raw-text support (jieba, SnowNLP) is only loaded for raw-text runs.
+            from mhch.text.prepare import prepare_utterance
+
+            return prepare_utterance(Utterance(role=role, text=text), self.vocab)
+        if token_ids is None:
+            raise InvalidUtteranceError(
+                "this model was trained on token ids and has no vocabulary for text: send 'token_ids'"
+            )
+        ids = [int(i) for i in token_ids]
+        bad = [i for i in ids if not 0 <= i < self.vocab_size]
+        if bad:
+            raise InvalidUtteranceError(
+                f"token id {bad[0]} is outside the model's vocabulary of {self.vocab_size} ids"
+            )
+        return Utterance(role=role, token_ids=ids, text=text, features=self._check_features(ids, features))
+
+    def make_dialogue(self, utterances: Sequence[Mapping[str, Any]]) -> list[Utterance]:
+        """:meth:`make_utterance` for each item (``role`` and ``text`` or ``token_ids``, optional
+        ``features``); an error names the position of the utterance it is about."""
+        prepared = []
+        for i, item in enumerate(utterances):
+            try:
+                prepared.append(
+                    self.make_utterance(
+                        item["role"], item.get("text"), item.get("token_ids"), item.get("features")
+                    )
+                )
+            except InvalidUtteranceError as err:
+                raise InvalidUtteranceError(f"utterance {i}: {err}") from None
+            except KeyError:
+                raise InvalidUtteranceError(f"utterance {i}: no 'role'") from None
+        return prepared
+
+    def _check_features(self, ids: list[int], features: Mapping[str, Any] | None) -> dict[str, Any]:
+        features = dict(features or {})
+        missing = [name for name in self.required if name not in features]
+        if missing:
+            raise InvalidUtteranceError(
+                f"this model needs the per-utterance features {', '.join(self.required)}; "
+                f"missing: {', '.join(missing)}"
+            )
+        for name in (FEATURE_TERM_FREQUENCY, FEATURE_POS):
+            if name in features:
+                values = features[name]
+                if not isinstance(values, list) or len(values) != len(ids):
+                    raise InvalidUtteranceError(
+                        f"feature {name!r} must be a list with one value per token id"
+                    )
+                if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+                    raise InvalidUtteranceError(f"feature {name!r} must hold finite numbers")
+        if FEATURE_POS in features:
+            limit = self.pos_vocab_size
+            if not all(float(v).is_integer() and 0 <= v < limit for v in features[FEATURE_POS]):
+                raise InvalidUtteranceError(f"feature 'pos' must hold integer tag ids in 0..{limit - 1}")
+        if FEATURE_SENTIMENT_SCORE in features:
+            score = features[FEATURE_SENTIMENT_SCORE]
+            if not isinstance(score, int | float) or not math.isfinite(score):
+                raise InvalidUtteranceError("feature 'sentiment_score' must be a finite number")
+        return features
