@@ -25,9 +25,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mhch.atomic import write_json_atomic
+from mhch.training.rundir import THRESHOLD
+
 Target = Literal["f1", "max_ic", "min_recall"]
 TARGETS: tuple[Target, ...] = ("f1", "max_ic", "min_recall")
-THRESHOLD_FILE = "threshold.json"
 
 
 class ThresholdTargetError(ValueError):
@@ -153,9 +155,7 @@ def choose_threshold(
 
 def save_threshold(run_dir: Path, choice: ThresholdChoice, split: str = "validation") -> Path:
     """Record the choice in RUN/threshold.json (atomically)."""
-    from mhch.training.checkpoint import write_json_atomic
-
-    path = Path(run_dir) / THRESHOLD_FILE
+    path = Path(run_dir) / THRESHOLD
     record = {
         **choice.to_dict(),
         "split": split,
@@ -179,7 +179,7 @@ def calibrate_run(
     labelled = [d for d in validation if d.has_labels]
     if not labelled:
         raise ValueError(f"{run_dir}: the validation split has no fully labelled dialogue")
-    preds = predict(run.model, labelled, run.truncation)
+    preds = predict(run.model, labelled, run.model.truncation)
     choice = choose_threshold(
         [[int(y) for y in p.labels if y is not None] for p in preds],
         [p.transfer_probs for p in preds],
