@@ -26,7 +26,9 @@ COMMAND_MODULES = (
 )
 
 for _module in COMMAND_MODULES:
-    importlib.import_module(_module)
+    _commands = getattr(importlib.import_module(_module), "commands", None)
+    if _commands is not None:  # a module that declares its own `commands` app: merge it
+        app.registered_commands.extend(_commands.registered_commands)
 
 
 @app.callback()

@@ -1,5 +1,6 @@
 """`mhch serve`, `mhch predict` and `mhch threshold`: argument parsing and printing only;
-the work is in :mod:`mhch.serving`."""
+the work is in :mod:`mhch.serving`. The commands are declared on this module's own
+``commands`` app, which cli/main.py merges into ``mhch``."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from mhch.cli.main import app
+commands = typer.Typer()
 
 EXIT_LIBRARY_ERROR = 2
 LIBRARY_ERRORS = (ValueError, KeyError, OSError, NotImplementedError)
@@ -30,7 +31,7 @@ def _check_threshold(threshold: float | None) -> None:
         raise ValueError(f"--threshold must be in [0, 1], got {threshold}")
 
 
-@app.command("serve")
+@commands.command("serve")
 def serve(
     run: Path = typer.Argument(..., help="Run directory of a causal model (written by `mhch train`)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
@@ -71,7 +72,7 @@ def serve(
     uvicorn.run(create_app(predictor, limits), host=host, port=port, log_level="info")
 
 
-@app.command("predict")
+@commands.command("predict")
 def predict(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     input_file: Path = typer.Argument(..., help="Dialogues: raw RSSN-schema JSON/JSONL or mhch JSONL."),
@@ -82,7 +83,7 @@ def predict(
     batch_size: int = typer.Option(32, "--batch-size", help="Dialogues per batch."),
 ) -> None:
     """Write per-utterance transfer probabilities, decisions and (CEM models) user state."""
-    from mhch.serving.predictor import predict_file
+    from mhch.serving.batch import predict_file
 
     target = out if out is not None else input_file.with_name(f"{input_file.stem}.predictions.jsonl")
     try:
@@ -96,7 +97,7 @@ def predict(
     _out.print(f"wrote {rows} utterance rows to {target}{note}", highlight=False)
 
 
-@app.command("threshold")
+@commands.command("threshold")
 def threshold_command(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     target: str = typer.Option(
@@ -106,6 +107,7 @@ def threshold_command(
 ) -> None:
     """Choose the decision threshold on validation data and record it in RUN/threshold.json."""
     from mhch.serving.threshold import calibrate_run, parse_target
+    from mhch.training.rundir import THRESHOLD
 
     try:
         name, value = parse_target(target)
@@ -116,6 +118,6 @@ def threshold_command(
     _out.print(
         f"threshold {choice.threshold:.6g} for {target} on {choice.n_utterances} validation utterances: "
         f"F1 {m['f1']:.4f}, precision {m['precision']:.4f}, recall {m['recall']:.4f}, IC {m['ic']:.4f}; "
-        f"recorded in {run / 'threshold.json'}",
+        f"recorded in {run / THRESHOLD}",
         highlight=False,
     )
