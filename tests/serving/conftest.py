@@ -42,12 +42,6 @@ def dami_causal_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def dami_faithful_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.set_num_threads(1)
-    return train_tiny_dami(tmp_path_factory.mktemp("dami-faithful") / "run", "faithful")
-
-
-@pytest.fixture(scope="session")
 def cem_causal_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One epoch of a tiny causal CEM-RSSN(U) (user state over fixed slots) on the fixture."""
     from mhch.training.trainer import train_run

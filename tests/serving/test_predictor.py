@@ -1,26 +1,18 @@
-"""Streaming decisions equal offline batch decisions; non-causal models are refused;
-conversation state is bounded (LRU and idle expiry)."""
+"""HandoffPredictor: streaming decisions equal offline batch decisions, one model step per
+utterance; non-causal models are refused; the threshold decides."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from pathlib import Path
 
 import pytest
 import torch
-from serving_helpers import FIXTURE, FutureLeakingModel, TinyCausalModel, TinyRun, make_loaded_run
+from serving_helpers import FutureLeakingModel, TinyRun, make_loaded_run
 
-from mhch.models.registry import DataInfo
-from mhch.serving.predictor import (
-    ConversationLimitError,
-    HandoffPredictor,
-    InvalidUtteranceError,
-    NotServableError,
-    UnknownConversationError,
-    predict_dialogues,
-    predict_file,
-)
+from mhch.serving import predictor as predictor_module
+from mhch.serving.batch import predict_dialogues
+from mhch.serving.errors import NotServableError
+from mhch.serving.predictor import HandoffPredictor
 
 
 def test_streaming_equals_offline_for_every_utterance(tiny_run: TinyRun) -> None:
@@ -90,77 +82,23 @@ def test_threshold_override_and_decisions(tiny_run: TinyRun) -> None:
         HandoffPredictor(tiny_run.run, threshold=1.5)
 
 
-def test_lru_eviction_and_per_conversation_limit(tiny_run: TinyRun) -> None:
-    predictor = HandoffPredictor(tiny_run.run, max_conversations=3)
-    for cid in ("a", "b", "c"):
-        predictor.add_utterance(cid, "customer", text="在吗")
-    predictor.add_utterance("a", "agent", text="亲，在的")  # a is now the most recent
-    predictor.add_utterance("d", "customer", text="hello")  # evicts b, the least recently active
-    assert predictor.conversation_count() == 3
-    assert predictor.stats.evicted == 1
-    with pytest.raises(UnknownConversationError, match="'b'"):
-        predictor.get("b")
-    assert len(predictor.get("a").decisions) == 2
-    # A conversation holds at most the model's 6 utterances (TRUNCATION in conftest).
-    for _ in range(4):
-        predictor.add_utterance("a", "customer", text="快递呢")
-    with pytest.raises(ConversationLimitError, match="already has 6 utterances"):
-        predictor.add_utterance("a", "customer", text="快递呢")
-    predictor.delete("a")
-    with pytest.raises(UnknownConversationError):
-        predictor.delete("a")
+def test_names_imported_from_the_predictor_module_still_resolve() -> None:
+    """predictor.py once held the store, the input checks and the batch paths; what callers
+    imported from it stays importable from there (the same objects as in their new homes)."""
+    from mhch.serving import batch, conversations, decisions, errors
 
-
-def test_idle_conversations_expire(tiny_run: TinyRun) -> None:
-    now = [100.0]
-    predictor = HandoffPredictor(tiny_run.run, idle_seconds=10, clock=lambda: now[0])
-    predictor.add_utterance("old", "customer", text="在吗")
-    now[0] = 105.0
-    predictor.add_utterance("new", "customer", text="在吗")
-    now[0] = 110.0  # "old" idle for 10 s: gone; "new" idle for 5 s: kept
-    assert predictor.conversation_count() == 1
-    assert predictor.get("new").idle_seconds == 5.0
-    with pytest.raises(UnknownConversationError):
-        predictor.get("old")
-    assert predictor.stats.expired == 1
-    # A fresh utterance for an expired id starts a new conversation at index 0.
-    assert predictor.add_utterance("old", "customer", text="在吗").index == 0
-
-
-def test_bad_input_is_rejected_before_any_state_changes(tiny_run: TinyRun, tmp_path: Path) -> None:
-    predictor = HandoffPredictor(tiny_run.run)
-    with pytest.raises(InvalidUtteranceError, match="role must be 'customer' or 'agent'"):
-        predictor.add_utterance("z", "robot", text="hi")
-    with pytest.raises(InvalidUtteranceError, match="trained on raw text: send 'text'"):
-        predictor.add_utterance("z", "customer", token_ids=[3, 4])
-    assert predictor.conversation_count() == 0
-    # A token-id run: ids must be inside the vocabulary and required features present.
-    info = DataInfo(vocab_size=10, has_term_frequency=True)
-    ids_run = make_loaded_run(TinyCausalModel(10), None, info, tmp_path)
-    ids_predictor = HandoffPredictor(ids_run)
-    with pytest.raises(InvalidUtteranceError, match="token id 10 is outside the model's vocabulary of 10"):
-        ids_predictor.add_utterance("z", "customer", token_ids=[3, 10], features={"tf": [0.1, 0.2]})
-    with pytest.raises(InvalidUtteranceError, match="needs the per-utterance features tf"):
-        ids_predictor.add_utterance("z", "customer", token_ids=[3, 4])
-    with pytest.raises(InvalidUtteranceError, match="one value per token id"):
-        ids_predictor.add_utterance("z", "customer", token_ids=[3, 4], features={"tf": [0.1]})
-    with pytest.raises(InvalidUtteranceError, match="has no vocabulary for text"):
-        ids_predictor.add_utterance("z", "customer", text="hello")
-    ok = ids_predictor.add_utterance("z", "customer", token_ids=[3, 4], features={"tf": [0.1, 0.2]})
-    assert ok.index == 0 and 0.0 < ok.probability < 1.0
-
-
-def test_predict_file_writes_one_row_per_utterance(tiny_run: TinyRun, tmp_path: Path) -> None:
-    run = dataclasses.replace(tiny_run.run, threshold=0.3)
-    out = tmp_path / "pred" / "rows.jsonl"
-    rows, scored = predict_file(run, FIXTURE, out)
-    lines = [json.loads(line) for line in out.read_text(encoding="utf-8").splitlines()]
-    total = sum(len(json.loads(line)["session"]) for line in FIXTURE.read_text(encoding="utf-8").splitlines())
-    assert rows == len(lines) == total
-    assert scored == sum(1 for r in lines if r["scored"])
-    first = lines[0]
-    assert first["dialogue_id"] == "zh_1" and first["index"] == 0 and first["role"] == "customer"
-    assert first["label"] == "normal"
-    assert first["transfer"] == (first["transfer_probability"] > 0.3)
-    assert len(first["user_state"]) == 3
-    assert [p.name for p in out.parent.iterdir()] == ["rows.jsonl"]
+    homes = {
+        "predict_dialogues": batch,
+        "predict_file": batch,
+        "ConversationSnapshot": conversations,
+        "PredictorStats": conversations,
+        "UtteranceDecision": decisions,
+        "PredictorError": errors,
+        "NotServableError": errors,
+        "UnknownConversationError": errors,
+        "ConversationLimitError": errors,
+        "InvalidUtteranceError": errors,
+    }
+    for name, home in homes.items():
+        assert getattr(predictor_module, name) is getattr(home, name), name
+    assert set(homes) <= set(predictor_module.__all__)

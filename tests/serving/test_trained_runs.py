@@ -1,5 +1,6 @@
-"""The predictor, `mhch predict`, `mhch threshold` and `mhch serve` on run directories
-written by the real trainer (tiny DAMI on the raw-text fixture; logreg on Makeup2)."""
+"""The predictor and predict_file on run directories written by the real trainer (tiny DAMI
+and CEM-RSSN on the raw-text fixture; logreg on Makeup2). The commands on such runs are
+tested in tests/cli/test_serve_commands.py."""
 
 from __future__ import annotations
 
@@ -7,21 +8,15 @@ import json
 from pathlib import Path
 from typing import Any
 
-import httpx
 import pytest
-import uvicorn
-from serving_helpers import FIXTURE, LiveServer
-from typer.testing import CliRunner
+from serving_helpers import FIXTURE
 
-from mhch.cli.main import app
 from mhch.data.registry import load_dataset
 from mhch.data.splits import make_split
 from mhch.evaluation.evaluate import predict
-from mhch.serving.predictor import HandoffPredictor, NotServableError, predict_dialogues, predict_file
+from mhch.serving.batch import predict_dialogues, predict_file
+from mhch.serving.predictor import HandoffPredictor
 from mhch.training.data import split_part_for_run
-from mhch.training.rundir import load_run
-
-runner = CliRunner()
 
 
 def _assert_stream_equals_offline(predictor: HandoffPredictor, raw: list[Any], prepared: list[Any]) -> int:
@@ -95,65 +90,3 @@ def test_real_dataset_test_fold_streams_like_offline(data_dir: Path, tmp_path: P
     expected = predict(predictor.model, test[:1], predictor.truncation)[0].transfer_probs[0]
     assert first["transfer_probability"] == pytest.approx(expected, abs=1e-9)
     assert first["label"] in ("normal", "transferable")
-
-
-def test_faithful_model_is_refused_by_predictor_and_serve(dami_faithful_dir: Path) -> None:
-    with pytest.raises(NotServableError, match="not causal"):
-        HandoffPredictor(dami_faithful_dir)
-    result = runner.invoke(app, ["serve", str(dami_faithful_dir), "--port", "1"])
-    assert result.exit_code == 2
-    assert "mode 'faithful'" in result.output and "mode=causal" in result.output
-
-
-def test_threshold_command_records_and_is_used(dami_causal_dir: Path) -> None:
-    result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "max_ic=0.5"])
-    assert result.exit_code == 0, result.output
-    record = json.loads((dami_causal_dir / "threshold.json").read_text())
-    assert record["target"] == "max_ic" and record["value"] == 0.5 and record["split"] == "validation"
-    assert record["metrics"]["ic"] <= 0.5
-    assert load_run(dami_causal_dir).threshold == record["threshold"]
-    assert HandoffPredictor(dami_causal_dir).threshold == record["threshold"]
-    bad = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "max_fun=1"])
-    assert bad.exit_code == 2 and "unknown threshold target" in bad.output
-    (dami_causal_dir / "threshold.json").unlink()
-
-
-def test_predict_command_writes_rows(dami_causal_dir: Path, tmp_path: Path) -> None:
-    out = tmp_path / "rows.jsonl"
-    result = runner.invoke(
-        app, ["predict", str(dami_causal_dir), str(FIXTURE), "--out", str(out), "--threshold", "0.4"]
-    )
-    assert result.exit_code == 0, result.output
-    rows = [json.loads(line) for line in out.read_text(encoding="utf-8").splitlines()]
-    assert len(rows) == sum(len(d) for d in load_dataset(FIXTURE).parts["all"])
-    assert all(r["transfer"] == (r["transfer_probability"] > 0.4) for r in rows)
-    assert {r["dialogue_id"] for r in rows} >= {"zh_1", "en_1"}
-    assert rows[0]["user_state"] is None  # DAMI has no user state
-    missing = runner.invoke(app, ["predict", str(tmp_path / "nope"), str(FIXTURE)])
-    assert missing.exit_code == 2 and "no such run directory" in missing.output
-
-
-def test_serve_command_wires_options_into_the_app(
-    dami_causal_dir: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    captured: dict[str, Any] = {}
-    monkeypatch.setattr(uvicorn, "run", lambda app_, **kw: captured.update(app=app_, **kw))
-    args = [
-        "serve",
-        str(dami_causal_dir),
-        "--port",
-        "8123",
-        "--threshold",
-        "0.25",
-        "--max-conversations",
-        "7",
-    ]
-    result = runner.invoke(app, args)
-    assert result.exit_code == 0, result.output
-    assert (captured["host"], captured["port"]) == ("127.0.0.1", 8123)
-    with LiveServer(captured["app"]) as server, httpx.Client(base_url=server.url) as client:
-        info = client.get("/model").json()
-        assert info["model"] == "dami" and info["mode"] == "causal" and info["threshold"] == 0.25
-        assert info["max_conversations"] == 7 and info["max_utterances"] == 30  # DAMI's 30 slots
-        r = client.post("/conversations/c/utterances", json={"role": "customer", "text": "我要转人工"})
-        assert r.status_code == 200 and r.json()["threshold"] == 0.25

@@ -1,0 +1,53 @@
+"""Checking request utterances against what the run was trained on."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from serving_helpers import TinyCausalModel, TinyRun, make_loaded_run
+
+from mhch.models.registry import DataInfo
+from mhch.serving.errors import InvalidUtteranceError
+from mhch.serving.inputs import UtteranceChecker, required_features
+from mhch.serving.predictor import HandoffPredictor
+
+
+def test_bad_input_is_rejected_before_any_state_changes(tiny_run: TinyRun, tmp_path: Path) -> None:
+    predictor = HandoffPredictor(tiny_run.run)
+    with pytest.raises(InvalidUtteranceError, match="role must be 'customer' or 'agent'"):
+        predictor.add_utterance("z", "robot", text="hi")
+    with pytest.raises(InvalidUtteranceError, match="trained on raw text: send 'text'"):
+        predictor.add_utterance("z", "customer", token_ids=[3, 4])
+    assert predictor.conversation_count() == 0
+    # A token-id run: ids must be inside the vocabulary and required features present.
+    info = DataInfo(vocab_size=10, has_term_frequency=True)
+    ids_run = make_loaded_run(TinyCausalModel(10), None, info, tmp_path)
+    ids_predictor = HandoffPredictor(ids_run)
+    with pytest.raises(InvalidUtteranceError, match="token id 10 is outside the model's vocabulary of 10"):
+        ids_predictor.add_utterance("z", "customer", token_ids=[3, 10], features={"tf": [0.1, 0.2]})
+    with pytest.raises(InvalidUtteranceError, match="needs the per-utterance features tf"):
+        ids_predictor.add_utterance("z", "customer", token_ids=[3, 4])
+    with pytest.raises(InvalidUtteranceError, match="one value per token id"):
+        ids_predictor.add_utterance("z", "customer", token_ids=[3, 4], features={"tf": [0.1]})
+    with pytest.raises(InvalidUtteranceError, match="has no vocabulary for text"):
+        ids_predictor.add_utterance("z", "customer", text="hello")
+    ok = ids_predictor.add_utterance("z", "customer", token_ids=[3, 4], features={"tf": [0.1, 0.2]})
+    assert ok.index == 0 and 0.0 < ok.probability < 1.0
+
+
+def test_dialogue_errors_name_the_utterance_and_features_are_checked() -> None:
+    info = DataInfo(vocab_size=10, has_pos=True, has_sentiment_score=True, pos_vocab_size=4)
+    checker = UtteranceChecker(None, info)
+    assert required_features(info) == ["pos", "sentiment_score"]
+    good = {"role": "agent", "token_ids": [1, 2], "features": {"pos": [0, 3], "sentiment_score": 0.5}}
+    assert [u.token_ids for u in checker.make_dialogue([good, good])] == [[1, 2], [1, 2]]
+    with pytest.raises(InvalidUtteranceError, match="utterance 1: no 'role'"):
+        checker.make_dialogue([good, {"token_ids": [1]}])
+    bad_pos = {**good, "features": {"pos": [0, 4], "sentiment_score": 0.5}}
+    with pytest.raises(
+        InvalidUtteranceError, match=r"utterance 0: feature 'pos' must hold integer tag ids in 0..3"
+    ):
+        checker.make_dialogue([bad_pos])
+    with pytest.raises(InvalidUtteranceError, match="'sentiment_score' must be a finite number"):
+        checker.make_utterance("agent", token_ids=[1], features={"pos": [0], "sentiment_score": float("nan")})
