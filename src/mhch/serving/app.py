@@ -199,8 +199,8 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
         run = predictor.run
         return {
             **predictor.describe(),
-            "run_dir": str(getattr(run, "run_dir", "")),
-            "meta": getattr(run, "meta", {}),
+            "run_dir": str(run.run_dir),
+            "meta": run.meta,
             "limits": {
                 "max_text_chars": limits.max_text_chars,
                 "max_token_ids": limits.max_token_ids,
