@@ -19,14 +19,14 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mhch.serving.predictor import (
+from mhch.serving.decisions import UtteranceDecision
+from mhch.serving.errors import (
     ConversationLimitError,
-    HandoffPredictor,
     InvalidUtteranceError,
     NotServableError,
     UnknownConversationError,
-    UtteranceDecision,
 )
+from mhch.serving.predictor import HandoffPredictor
 from mhch.serving.schemas import (
     CONVERSATION_ID_PATTERN,
     ConversationOut,
@@ -199,8 +199,8 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
         run = predictor.run
         return {
             **predictor.describe(),
-            "run_dir": str(getattr(run, "run_dir", "")),
-            "meta": getattr(run, "meta", {}),
+            "run_dir": str(run.run_dir),
+            "meta": run.meta,
             "limits": {
                 "max_text_chars": limits.max_text_chars,
                 "max_token_ids": limits.max_token_ids,
