@@ -59,3 +59,39 @@ def write_run(
         full = {k: metrics.get(k, 0.5) for k in METRIC_KEYS} | metrics | {"selected_epoch": 1}
         (run / "metrics.json").write_text(json.dumps(full), encoding="utf-8")
     return run
+
+
+def write_report_grid(out: Path) -> None:
+    """The report tests' output directory: 15 complete runs (whose numbers the tests check)
+    and one incomplete one."""
+    make_run = write_run
+    # Makeup2: RSSN vs CEM-RSSN(full), 3 seeds each, paired by seed.
+    rssn_ic, cem_ic = [0.60, 0.62, 0.67], [0.50, 0.55, 0.52]
+    for seed in range(3):
+        make_run(out, "rssn", "makeup2", seed, {"f1": 0.60 + 0.02 * seed, "ic": rssn_ic[seed], "gt_1": 0.70})
+        make_run(
+            out,
+            "cem-rssn-full",
+            "makeup2",
+            seed,
+            {"f1": 0.64, "ic": cem_ic[seed], "gt_1": 0.75 + 0.01 * seed},
+        )
+    # The eta_c sweep of CEM-RSSN(full): must not leak into the main tables.
+    for eta, f1 in ((0.0, 0.10), (1.0, 0.20)):
+        for seed in range(2):
+            make_run(out, "cem-rssn-full", "makeup2", seed, {"f1": f1, "ic": 0.9}, params={"eta_c": eta})
+    # Clothing: DAMI vs CEM-DAMI(C), 2 seeds; DAMI's own Mac.F1 differs from sklearn's.
+    for seed in range(2):
+        make_run(
+            out,
+            "dami",
+            "clothing",
+            seed,
+            {"f1": 0.66, "macro_f1": 0.70, "macro_f1_dami": 0.80, "ic": 0.58 + 0.02 * seed},
+        )
+        make_run(
+            out, "cem-dami-c", "clothing", seed, {"f1": 0.67, "macro_f1_dami": 0.81, "ic": 0.50 + 0.04 * seed}
+        )
+    # A dataset without published numbers, and an unfinished run.
+    make_run(out, "rssn", "synth", 0, {"f1": 0.3})
+    make_run(out, "rssn", "synth", 1, {"f1": 0.5}, complete=False)

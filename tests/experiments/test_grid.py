@@ -1,4 +1,4 @@
-"""Grid files: parsing, clear errors, expansion (restrict, fallback, sweep) and run names."""
+"""Grid files: parsing, clear errors and expansion (restrict, fallback, sweep)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,7 @@ from mhch.experiments.grid import (
     load_profile,
     missing_reason,
     parse_grid,
-    run_name,
 )
-from mhch.training.config import RunConfig
 
 GRID = """
 [grid]
@@ -174,20 +172,6 @@ def test_load_grid_reports_a_missing_file(tmp_path: Path) -> None:
     assert load_grid(path).name == "mine"
 
 
-def test_run_names_are_deterministic_and_hash_only_what_changes_results() -> None:
-    plain = RunConfig(model="rssn", data="makeup2", fold=2, seed=1)
-    assert run_name(plain) == "rssn-makeup2-fold2-seed1"
-    # where the data lives, or on which device, is not part of a run's identity
-    assert run_name(plain.model_copy(update={"data_dir": "/x", "device": "cuda"})) == run_name(plain)
-    a = RunConfig(model="cem-rssn-full", data="makeup2", model_params={"eta_c": 0.1})
-    b = RunConfig(model="cem-rssn-full", data="makeup2", model_params={"eta_c": 1.0})
-    assert run_name(a) != run_name(b)
-    assert (
-        run_name(a).startswith("cem-rssn-full-makeup2-fold0-seed0-") and len(run_name(a).split("-")[-1]) == 8
-    )
-    assert run_name(RunConfig(model="rssn", data="/tmp/my data.jsonl")) == "rssn-my_data-fold0-seed0"
-
-
 def test_shipped_profiles_expand() -> None:
     quick = expand(load_profile("quick"), is_available=everything)
     # makeup2: 4 RSSN-family models; clothing: DAMI + CEM-DAMI(C); x 3 seeds; sweep 1 x 3
@@ -211,25 +195,3 @@ def test_availability_checks_files_under_the_data_dir(data_dir: Path, tmp_path: 
     assert missing_reason(str(tmp_path / "none.jsonl")) is not None
     with pytest.raises(GridError, match="unknown dataset"):
         missing_reason("makeup9", str(data_dir))
-
-
-def test_cli_turns_grid_errors_into_one_line(tmp_path: Path) -> None:
-    from typer.testing import CliRunner
-
-    from mhch.cli.main import app
-
-    bad = tmp_path / "bad.toml"
-    bad.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["nosuchmodel"]\n', encoding="utf-8")
-    runner = CliRunner()
-    result = runner.invoke(app, ["reproduce", "--grid", str(bad), "--dry-run", "--out", str(tmp_path / "o")])
-    assert result.exit_code == 2
-    assert "error:" in result.output and "bad.toml" in result.output and "nosuchmodel" in result.output
-    assert "Traceback" not in result.output
-    wrong = runner.invoke(app, ["reproduce", "--profile", "quick", "--seeds", "x", "--dry-run"])
-    assert wrong.exit_code == 2 and "--seeds takes integers" in wrong.output
-    good = tmp_path / "good.toml"
-    good.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n', encoding="utf-8")
-    executor = runner.invoke(
-        app, ["reproduce", "--grid", str(good), "--executor", "slurm", "--out", str(tmp_path)]
-    )
-    assert executor.exit_code == 2 and "unknown executor 'slurm'" in executor.output

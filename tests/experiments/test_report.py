@@ -6,11 +6,9 @@ import re
 from pathlib import Path
 
 import pytest
-from fake_runs import write_run
+from fake_runs import write_report_grid, write_run
 from scipy import stats as scipy_stats
-from typer.testing import CliRunner
 
-from mhch.cli.main import app
 from mhch.experiments.report import ReportError, ReportResult, build_report, load_runs
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -31,37 +29,7 @@ def _cells(row: str) -> list[str]:
 @pytest.fixture(scope="module")
 def grid_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("report") / "out"
-    make_run = write_run
-    # Makeup2: RSSN vs CEM-RSSN(full), 3 seeds each, paired by seed.
-    rssn_ic, cem_ic = [0.60, 0.62, 0.67], [0.50, 0.55, 0.52]
-    for seed in range(3):
-        make_run(out, "rssn", "makeup2", seed, {"f1": 0.60 + 0.02 * seed, "ic": rssn_ic[seed], "gt_1": 0.70})
-        make_run(
-            out,
-            "cem-rssn-full",
-            "makeup2",
-            seed,
-            {"f1": 0.64, "ic": cem_ic[seed], "gt_1": 0.75 + 0.01 * seed},
-        )
-    # The eta_c sweep of CEM-RSSN(full): must not leak into the main tables.
-    for eta, f1 in ((0.0, 0.10), (1.0, 0.20)):
-        for seed in range(2):
-            make_run(out, "cem-rssn-full", "makeup2", seed, {"f1": f1, "ic": 0.9}, params={"eta_c": eta})
-    # Clothing: DAMI vs CEM-DAMI(C), 2 seeds; DAMI's own Mac.F1 differs from sklearn's.
-    for seed in range(2):
-        make_run(
-            out,
-            "dami",
-            "clothing",
-            seed,
-            {"f1": 0.66, "macro_f1": 0.70, "macro_f1_dami": 0.80, "ic": 0.58 + 0.02 * seed},
-        )
-        make_run(
-            out, "cem-dami-c", "clothing", seed, {"f1": 0.67, "macro_f1_dami": 0.81, "ic": 0.50 + 0.04 * seed}
-        )
-    # A dataset without published numbers, and an unfinished run.
-    make_run(out, "rssn", "synth", 0, {"f1": 0.3})
-    make_run(out, "rssn", "synth", 1, {"f1": 0.5}, complete=False)
+    write_report_grid(out)
     return out
 
 
@@ -157,7 +125,7 @@ def test_runs_in_different_settings_are_not_pooled(tmp_path: Path) -> None:
     make_run(out, "rssn", "makeup2", 0, {"f1": 0.2}, epochs=1)
     make_run(out, "rssn", "makeup2", 0, {"f1": 0.6}, epochs=80)
     report = build_report(out).path.read_text(encoding="utf-8")
-    rows = [_cells(r) for r in report.splitlines() if re.match(r"\| RSSN \[[0-9a-f]{6}\] \| ours", r)]
+    rows = [_cells(r) for r in report.splitlines() if re.match(r"\| RSSN \[[0-9a-f]{8}\] \| ours", r)]
     assert sorted(r[11] for r in rows) == ["20.0", "60.0"]
 
 
@@ -187,15 +155,6 @@ def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:
     assert f"warning: {broken.name}: unreadable run directory" in report
 
 
-def test_report_command(built: ReportResult, grid_out: Path, tmp_path: Path) -> None:
-    runner = CliRunner()
-    before = built.path.read_text(encoding="utf-8")
-    done = runner.invoke(app, ["report", str(grid_out)])
-    assert done.exit_code == 0, done.output
-    assert "15 runs, 3 figures" in done.output
-    assert built.path.read_text(encoding="utf-8") == before  # rebuilt from the same runs: same report
-    missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
-    assert missing.exit_code == 2
-    assert "no runs/ directory" in missing.output
+def test_a_directory_without_runs_is_a_report_error(tmp_path: Path) -> None:
     with pytest.raises(ReportError):
         build_report(tmp_path / "nothing")

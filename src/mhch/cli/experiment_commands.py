@@ -3,15 +3,14 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
-from mhch.cli.main import app
+# Merged into the `mhch` app by mhch.cli.main.
+commands = typer.Typer()
 
 EXIT_RUNS_FAILED = 1
 EXIT_LIBRARY_ERROR = 2
@@ -43,13 +42,7 @@ def _ints(values: list[str] | None, option: str) -> list[int] | None:
         raise _fail(f"{option} takes integers, got {', '.join(items)}") from None
 
 
-def _duration(seconds: float) -> str:
-    from mhch.experiments.progress import format_duration
-
-    return format_duration(seconds)
-
-
-@app.command()
+@commands.command("reproduce")
 def reproduce(
     profile: str = typer.Option("quick", "--profile", help="Shipped grid: quick (minutes) or paper (days)."),
     grid: Path | None = typer.Option(None, "--grid", help="Your own grid TOML file (overrides --profile)."),
@@ -78,6 +71,7 @@ def reproduce(
     Runs whose directory is already complete are skipped, so an interrupted grid resumes
     where it stopped. The report is rebuilt from every run directory under OUT/runs/.
     """
+    from mhch.experiments.dryrun import dry_run as print_dry_run
     from mhch.experiments.executors import default_jobs, make_executor
     from mhch.experiments.grid import load_grid, load_profile
     from mhch.experiments.runner import plan_grid
@@ -101,7 +95,7 @@ def reproduce(
         for note in plan.expansion.notes:
             _err.print(f"note: {escape(note)}", highlight=False)
         if dry_run:
-            _dry_run(plan, n_jobs, out_dir, calibrate)
+            print_dry_run(plan, n_jobs, out_dir, calibrate=calibrate, out=_out, err=_err)
             return
         runner = make_executor(executor, jobs=n_jobs, address=address)
         result = run_grid(plan, out_dir, runner, console=_err)
@@ -128,82 +122,7 @@ def reproduce(
         raise typer.Exit(EXIT_RUNS_FAILED)
 
 
-def _setting_of(run_name: str) -> str:
-    """The hash suffix of a run directory name (see mhch.experiments.grid.run_name), or "-"."""
-    tail = run_name.rsplit("-", 1)[-1]
-    return tail if len(tail) == 8 and not tail.startswith("seed") else "-"
-
-
-def _dry_run(plan, jobs: int, out_dir: Path, calibrate: bool) -> None:
-    """The grid, one row per model x dataset x params (folds and seeds counted), and its cost."""
-    from mhch.experiments.estimate import estimate_grid
-    from mhch.experiments.grid import identity
-
-    estimate = None
-    if plan.todo:
-        if calibrate:
-            _err.print("calibrating: timing a few training steps per model setting ...")
-        estimate = estimate_grid([p.run for p in plan.todo], jobs, calibrated=calibrate)
-    by_name = {e.run.name: e for e in estimate.runs} if estimate else {}
-
-    rows: dict[tuple, dict] = {}
-    legend: dict[str, str] = {}
-    for p in plan.runs:
-        c = p.run.config
-        setting = _setting_of(p.run.name)
-        eta_c = c.model_params.get("eta_c")
-        key = (c.model, c.data, "-" if eta_c is None else f"{eta_c:g}", setting)
-        if setting != "-":
-            legend[setting] = json.dumps(identity(c), sort_keys=True)
-        row = rows.setdefault(key, {"runs": 0, "complete": 0, "folds": set(), "seeds": set(), "est": []})
-        row["runs"] += 1
-        row["complete"] += p.status == "complete"
-        row["folds"].add(c.fold)
-        row["seeds"].add(c.seed)
-        if p.run.name in by_name:
-            row["est"].append(by_name[p.run.name])
-    table = Table(title=f"grid {escape(str(out_dir))}: {len(plan.runs)} runs")
-    for column in (
-        "model",
-        "data",
-        "eta_c",
-        "setting",
-        "folds x seeds",
-        "complete",
-        "epochs x steps",
-        "per run",
-    ):
-        table.add_column(column)
-    for (model, data, eta_c, setting), row in rows.items():
-        est = row["est"]
-        table.add_row(
-            model,
-            escape(data),
-            eta_c,
-            setting,
-            f"{len(row['folds'])} x {len(row['seeds'])}",
-            f"{row['complete']}/{row['runs']}",
-            f"{est[0].epochs} x {est[0].steps_per_epoch}" if est else "–",
-            _duration(sum(e.seconds for e in est) / len(est)) if est else "–",
-        )
-    _out.print(table)
-    for setting, text in legend.items():
-        _out.print(f"setting {setting}: {escape(text)}", highlight=False, soft_wrap=True)
-    if estimate is None:
-        _out.print(f"every run is already complete: `mhch report {out_dir}` rebuilds the report")
-        return
-    _out.print(
-        f"{len(plan.todo)} runs to do ({len(plan.complete)} complete), {estimate.total_steps} training "
-        f"steps: about {_duration(estimate.total_seconds)} of work, {_duration(estimate.wall_seconds)} "
-        f"wall-clock on {jobs} worker(s)",
-        highlight=False,
-    )
-    _out.print(f"estimate source: {estimate.source}", highlight=False)
-    for note in estimate.notes:
-        _out.print(f"note: {escape(note)}", highlight=False)
-
-
-@app.command()
+@commands.command("report")
 def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output directory.")) -> None:
     """Rebuild report.md and the figures from the run directories under OUT/runs/ (no training)."""
     from mhch.experiments.report import build_report

@@ -26,7 +26,9 @@ COMMAND_MODULES = (
 )
 
 for _module in COMMAND_MODULES:
-    importlib.import_module(_module)
+    _imported = importlib.import_module(_module)
+    if hasattr(_imported, "commands"):  # a module that declares its own `commands` Typer
+        app.registered_commands.extend(_imported.commands.registered_commands)
 
 
 @app.callback()

@@ -81,10 +81,13 @@ class GridEstimate:
 
 def family(model: str) -> str:
     """The backbone a model's cost is dominated by (CEM adds no parameters)."""
-    for name in STEP_SECONDS:
-        if model == name or model.endswith(f"-{name}") or f"-{name}-" in model:
-            return name
-    return model
+    from mhch.models.registry import get_spec
+
+    try:
+        spec = get_spec(model)
+    except KeyError:  # an unknown model has no timing figure of its own
+        return model
+    return spec.backbone if spec.backbone is not None and spec.is_cem else model
 
 
 def _cost_key(config: RunConfig) -> str:

@@ -4,7 +4,6 @@ and Fig. 3 eta_c sweep. Values come in as percentages; files are written atomica
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from mhch.atomic import atomic_path  # noqa: E402
 from mhch.experiments.stats import Summary, TTest, format_pvalue  # noqa: E402
 
 DPI = 120
@@ -23,17 +23,11 @@ TEST_LABELS = {"student": "Student", "welch": "Welch", "paired": "paired"}
 
 
 def save_figure(fig: Figure, path: Path) -> None:
-    """Write the PNG through a temporary file in the same directory, then rename it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".png", dir=path.parent)
-    os.close(fd)
+    """Write the PNG atomically (a temp file beside it, then renamed) and close the figure."""
     try:
-        fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight")
-        os.chmod(tmp, FILE_MODE)  # mkstemp creates files readable by the owner only
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight")
+            os.chmod(tmp, FILE_MODE)  # the temp file is readable by its owner only
     finally:
         plt.close(fig)
 

@@ -34,15 +34,13 @@ Schema (every table but ``[grid]`` is optional)::
     datasets = ["makeup2"]              # default: every dataset the model runs on
     seeds = [0]                         # default: the grid's seeds (--seeds narrows both)
 
-Each run's directory name is derived from its config alone (see :func:`run_name`), so the
-same cell always maps to the same directory and a finished run is found again.
+Each run's directory name is derived from its config alone
+(:func:`mhch.training.identity.run_id`), so the same cell always maps to the same directory
+and a finished run is found again.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import re
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -53,6 +51,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 from mhch.training.config import RunConfig
+from mhch.training.identity import run_id
 
 PROFILES: tuple[str, ...] = ("quick", "paper")
 
@@ -68,8 +67,6 @@ OVERRIDABLE = (
     "text",
     "device",
 )
-# Fields that say where or how, not what: they do not change a run's identity.
-NOT_IDENTITY = ("model", "data", "fold", "seed", "data_dir", "device")
 
 
 class GridError(ValueError):
@@ -277,11 +274,6 @@ def dataset_available(name: str, data_dir: str | None = None) -> bool:
     return missing_reason(name, data_dir) is None
 
 
-def _slug(text: str) -> str:
-    stem = Path(text).stem if text.endswith((".json", ".jsonl")) else text
-    return re.sub(r"[^A-Za-z0-9.]+", "_", stem).strip("_") or "data"
-
-
 def _model_param_defaults(model: str) -> dict[str, Any]:
     try:
         from mhch.models.registry import get_spec
@@ -298,25 +290,9 @@ def canonical_params(model: str, params: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in sorted(params.items()) if k not in defaults or defaults[k] != v}
 
 
-def identity(config: RunConfig) -> dict[str, Any]:
-    """The fields of a config that change its result, beyond model/data/fold/seed, that
-    differ from RunConfig's defaults."""
-    base = RunConfig(model=config.model, data=config.data).model_dump(mode="json")
-    current = config.model_dump(mode="json")
-    return {k: v for k, v in current.items() if k not in NOT_IDENTITY and v != base[k]}
-
-
-def run_name(config: RunConfig) -> str:
-    """``{model}-{data}-fold{k}-seed{s}``, plus ``-{hash}`` of the non-default settings."""
-    name = f"{config.model}-{_slug(config.data)}-fold{config.fold}-seed{config.seed}"
-    extra = identity(config)
-    if extra:
-        digest = hashlib.sha256(json.dumps(extra, sort_keys=True).encode()).hexdigest()[:8]
-        name = f"{name}-{digest}"
-    return name
-
-
-def _make_config(spec: GridSpec, model: str, data: str, fold: int, seed: int, params: dict, data_dir):
+def _make_config(
+    spec: GridSpec, model: str, data: str, fold: int, seed: int, params: dict[str, Any], data_dir: str | None
+) -> RunConfig:
     try:
         return RunConfig(
             model=model,
@@ -423,7 +399,7 @@ def expand(
         for fold in g.folds[:1] if data in single_fold else g.folds:
             for seed in seeds:
                 config = _make_config(spec, model, data, fold, seed, params, data_dir)
-                name = run_name(config)
+                name = run_id(config)
                 if name not in seen:
                     seen.add(name)
                     runs.append(GridRun(config=config, name=name, in_sweep=in_sweep))

@@ -12,7 +12,8 @@ from rich.console import Console
 from mhch.experiments.executors import LocalExecutor, RayExecutor, RunJob, RunResult
 from mhch.experiments.grid import Expansion, GridRun, GridSpec, expand
 from mhch.experiments.progress import GridProgress
-from mhch.experiments.report import RUNS_DIR, ReportResult, build_report
+from mhch.experiments.records import RUNS_DIR
+from mhch.experiments.report import ReportResult, build_report
 from mhch.training.rundir import EPOCHS, is_complete
 
 

@@ -1,0 +1,225 @@
+"""Reading run directories for the report, and grouping their runs.
+
+Reads OUT/runs/*/{config.json, meta.json, metrics.json} (nothing else: no model, no data).
+Runs are grouped by model, dataset and setting (:func:`mhch.training.identity.setting_id`:
+every config field that changes a result, except fold, seed and eta_c), so runs of different
+grids in one directory never pool.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mhch.experiments.paper_numbers import PAPER_ETA_C
+from mhch.experiments.stats import Summary, summarize
+from mhch.models.registry import get_spec
+from mhch.training.identity import setting_id
+from mhch.training.rundir import CONFIG, META, METRICS
+
+RUNS_DIR = "runs"
+# The training fields the settings table shows (model_params get a column of their own).
+TRAINING_FIELDS: tuple[str, ...] = (
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "max_steps_per_epoch",
+    "threshold",
+)
+
+
+class ReportError(ValueError):
+    """The output directory holds nothing a report can be built from."""
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    name: str
+    model: str
+    data: str
+    fold: int
+    seed: int
+    setting: str  # setting_id of the saved config: without fold, seed and eta_c
+    eta_c: float | None  # CEM models only
+    protocol: str
+    preset: str
+    metrics: dict[str, float]
+    training: dict[str, Any] = field(default_factory=dict)  # TRAINING_FIELDS + model_params
+
+    @property
+    def key(self) -> tuple[int, int]:
+        """What runs are paired by in a paired t-test."""
+        return (self.fold, self.seed)
+
+    def value(self, metric: str) -> float | None:
+        v = self.metrics.get(metric)
+        return None if v is None or v != v else float(v)  # NaN (e.g. an undefined AUC) = missing
+
+
+@dataclass
+class LoadedRuns:
+    records: list[RunRecord]
+    incomplete: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _data_key(data: str) -> str:
+    return Path(data).name if data.endswith((".json", ".jsonl")) else data
+
+
+def is_cem(model: str) -> bool:
+    """Whether a registered model is a CEM model; a model this installation does not know
+    is not (the report only reads its files)."""
+    try:
+        return get_spec(model).is_cem
+    except KeyError:
+        return False
+
+
+def _preset(config: dict[str, Any], meta: dict[str, Any]) -> str:
+    """How the model was configured, as a row label: the CEM preset and/or the model mode."""
+    params = config.get("model_params") or {}
+    preset = meta.get("model_preset") or params.get("preset")
+    mode = meta.get("model_mode") or params.get("mode") or (params.get("backbone") or {}).get("mode")
+    if is_cem(str(config.get("model", ""))) and preset is None:
+        preset = "paper"
+    parts = [f"{preset} preset"] if preset else []
+    if mode:
+        parts.append(str(mode))
+    return ", ".join(parts) or "default"
+
+
+def _eta_c(config: dict[str, Any]) -> float | None:
+    if not is_cem(str(config.get("model", ""))):
+        return None
+    return float((config.get("model_params") or {}).get("eta_c", PAPER_ETA_C))
+
+
+def _record(run_dir: Path) -> RunRecord:
+    config = _read_json(run_dir / CONFIG)
+    meta = _read_json(run_dir / META) if (run_dir / META).exists() else {}
+    metrics = _read_json(run_dir / METRICS)
+    if not isinstance(config, dict) or not isinstance(metrics, dict) or not isinstance(meta, dict):
+        raise ValueError("expected JSON objects")
+    return RunRecord(
+        name=run_dir.name,
+        model=str(config["model"]),
+        data=_data_key(str(config["data"])),
+        fold=int(meta.get("fold") if meta.get("fold") is not None else config.get("fold", 0)),
+        seed=int(config.get("seed", 0)),
+        setting=setting_id(config),
+        eta_c=_eta_c(config),
+        protocol=str(meta.get("protocol", "unknown protocol")),
+        preset=_preset(config, meta),
+        metrics={k: float(v) for k, v in metrics.items() if isinstance(v, int | float)},
+        training={k: config.get(k) for k in TRAINING_FIELDS}
+        | {"model_params": config.get("model_params") or {}},
+    )
+
+
+def load_runs(out_dir: Path) -> LoadedRuns:
+    """Every complete run under OUT/runs/ (a run is complete once metrics.json exists)."""
+    runs_dir = Path(out_dir) / RUNS_DIR
+    if not runs_dir.is_dir():
+        raise ReportError(f"{out_dir}: no {RUNS_DIR}/ directory; run `mhch reproduce --out {out_dir}` first")
+    loaded = LoadedRuns(records=[])
+    for run_dir in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+        if not (run_dir / METRICS).exists():
+            loaded.incomplete.append(run_dir.name)
+            continue
+        try:
+            record = _record(run_dir)
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            loaded.problems.append(f"{run_dir.name}: unreadable run directory ({err}); left out")
+            continue
+        loaded.records.append(record)
+    return loaded
+
+
+# ---------------------------------------------------------------------------------------------
+# Grouping
+
+
+@dataclass
+class Group:
+    """The runs of one model on one dataset in one setting (and one eta_c)."""
+
+    model: str
+    data: str
+    setting: str
+    runs: list[RunRecord]
+
+    def values(self, metric: str) -> list[float]:
+        return [v for r in self.runs if (v := r.value(metric)) is not None]
+
+    def by_key(self, metric: str) -> dict[tuple[int, int], float]:
+        return {r.key: v for r in self.runs if (v := r.value(metric)) is not None}
+
+    def summary(self, metric: str) -> Summary | None:
+        values = self.values(metric)
+        return summarize([100.0 * v for v in values]) if values else None
+
+    @property
+    def protocol(self) -> str:
+        return ", ".join(sorted({r.protocol for r in self.runs}))
+
+    @property
+    def preset(self) -> str:
+        return ", ".join(sorted({r.preset for r in self.runs}))
+
+    @property
+    def folds_and_seeds(self) -> str:
+        folds = sorted({r.fold for r in self.runs})
+        seeds = sorted({r.seed for r in self.runs})
+        return f"folds {_ranges(folds)} x seeds {_ranges(seeds)}"
+
+
+def _ranges(values: Sequence[int]) -> str:
+    if len(values) > 2 and list(values) == list(range(values[0], values[-1] + 1)):
+        return f"{values[0]}-{values[-1]}"
+    return ",".join(str(v) for v in values)
+
+
+def main_groups(records: Iterable[RunRecord]) -> list[Group]:
+    """Groups of the main grid: CEM runs at the paper's eta_c only (the others are the sweep)."""
+    buckets: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
+    for r in records:
+        if r.eta_c is None or abs(r.eta_c - PAPER_ETA_C) < 1e-12:
+            buckets[(r.model, r.data, r.setting)].append(r)
+    return [Group(m, d, s, runs) for (m, d, s), runs in buckets.items()]
+
+
+def sweep_groups(records: Iterable[RunRecord]) -> dict[tuple[str, str, str], dict[float, Group]]:
+    """(model, data, setting) -> eta_c -> group, where at least two eta_c values were run."""
+    buckets: dict[tuple[str, str, str], dict[float, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        if r.eta_c is not None:
+            buckets[(r.model, r.data, r.setting)][r.eta_c].append(r)
+    return {
+        key: {eta: Group(key[0], key[1], key[2], runs) for eta, runs in sorted(by_eta.items())}
+        for key, by_eta in sorted(buckets.items())
+        if len(by_eta) >= 2
+    }
+
+
+def find(groups: Sequence[Group], model: str, data: str) -> list[Group]:
+    return [g for g in groups if g.model == model and g.data == data]
+
+
+def pairs(groups: Sequence[Group], base: str, cem: str) -> list[tuple[Group, Group]]:
+    """(baseline group, CEM group) per dataset and setting pair where both ran."""
+    found = []
+    for data in sorted({g.data for g in groups}):
+        for a in find(groups, base, data):
+            for b in find(groups, cem, data):
+                found.append((a, b))
+    return found

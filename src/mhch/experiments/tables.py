@@ -1,0 +1,280 @@
+"""The report's markdown tables, rendered from groups of runs (:mod:`mhch.experiments.records`).
+
+Each function returns the table's lines; :mod:`mhch.experiments.report` puts them in sections.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+
+from mhch.experiments.paper_numbers import (
+    ACCURACY_METRICS,
+    METRIC_LABELS,
+    PAPER_PROTOCOL,
+    TABLE1,
+    TABLE3,
+    TABLE4_DATASETS,
+    TABLE4_IC,
+    PaperTable,
+    dataset_label,
+    model_label,
+)
+from mhch.experiments.records import TRAINING_FIELDS, Group, RunRecord
+from mhch.experiments.stats import Summary, TTest, all_ttests, format_pvalue
+from mhch.models.registry import get_spec
+
+
+def fmt(summary: Summary | None) -> str:
+    if summary is None:
+        return "–"
+    if summary.std is None:
+        return f"{summary.mean:.1f}"
+    return f"{summary.mean:.1f} ± {summary.std:.1f}"
+
+
+def fmt_paper(value: float | None) -> str:
+    return "–" if value is None else f"{value:.1f}"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def label(group: Group, groups: Sequence[Group]) -> str:
+    """Model name, plus the setting id when the same model ran in several settings."""
+    same = {g.setting for g in groups if g.model == group.model}
+    name = model_label(group.model)
+    return f"{name} [{group.setting}]" if len(same) > 1 else name
+
+
+def model_order(models: Iterable[str], *tables: PaperTable) -> list[str]:
+    """The models in the tables' row order (first table first), then the rest by name."""
+    known = list(dict.fromkeys(name for table in tables for name, _ in table.rows.values() if name))
+    models = set(models)
+    return [m for m in known if m in models] + sorted(models - set(known))
+
+
+def model_rank(groups: Sequence[Group]) -> dict[str, int]:
+    """Row order outside the paper's tables: the paper's model order, then the rest by name."""
+    order = model_order((g.model for g in groups), TABLE3, TABLE1)
+    return {model: i for i, model in enumerate(order)}
+
+
+def protocols(groups: Iterable[Group]) -> str:
+    return ", ".join(sorted({p for g in groups for p in g.protocol.split(", ")}))
+
+
+def _metric_columns(metrics: Sequence[str], macro_key: str) -> list[str]:
+    return [macro_key if m == "macro_f1" else m for m in metrics]
+
+
+def _our_rows(
+    model_groups: Sequence[Group], mine: Sequence[Group]
+) -> list[tuple[list[str], dict[str, Group]]]:
+    """One row start (label, source, preset, protocols) per setting of one model, with the
+    setting's groups by dataset."""
+    rows = []
+    for setting in sorted({g.setting for g in model_groups}):
+        per_data = {g.data: g for g in model_groups if g.setting == setting}
+        any_group = next(iter(per_data.values()))
+        rows.append(
+            ([label(any_group, mine), "ours", any_group.preset, protocols(per_data.values())], per_data)
+        )
+    return rows
+
+
+def accuracy_table(table: PaperTable, groups: Sequence[Group]) -> list[str]:
+    """The paper's Table 1 or 3: for each model we ran, our row and the paper's row."""
+    mine = [g for g in groups if g.data in table.datasets]
+    if not mine:
+        names = " or ".join(dataset_label(d) for d in table.datasets)
+        return [f"_No runs on {names}: nothing to compare with Table {table.number}._"]
+    columns = _metric_columns(ACCURACY_METRICS, table.macro_f1_key)
+    header = ["Model", "Source", "Preset / mode", "Protocol"]
+    for d in table.datasets:
+        header += [f"{dataset_label(d)} n"] + [f"{dataset_label(d)} {METRIC_LABELS[m]}" for m in columns]
+    rows = []
+    for model in model_order((g.model for g in mine), table):
+        for row, per_data in _our_rows([g for g in mine if g.model == model], mine):
+            for d in table.datasets:
+                g = per_data.get(d)
+                row += [str(len(g.runs)) if g else "0"]
+                row += [fmt(g.summary(m)) if g else "–" for m in columns]
+            rows.append(row)
+        paper = [fmt_paper(table.value(model, d, m)) for d in table.datasets for m in ACCURACY_METRICS]
+        if any(v != "–" for v in paper):
+            row = [model_label(model), "paper", "as published", PAPER_PROTOCOL]
+            for i, _ in enumerate(table.datasets):
+                block = paper[i * len(ACCURACY_METRICS) : (i + 1) * len(ACCURACY_METRICS)]
+                row += [""] + block
+            rows.append(row)
+    # This text is report output (committed reports hold it), so its wording stays as it is;
+    # the section it cites is docs/design/dami.md §4.
+    macro = (
+        "F1 of macro P and macro R (DAMI's Macro F1, dami.md §4)"
+        if table.macro_f1_key == "macro_f1_dami"
+        else "mean of the two classes' F1 (sklearn macro, as the RSSN/CEM code)"
+    )
+    return [
+        *markdown_table(header, rows),
+        "",
+        f"Metrics in %, mean ± standard deviation (ddof = 1) over n runs; Mac.F1 = {macro}.",
+    ]
+
+
+def _ttest_cells(tests: dict[str, TTest | None]) -> list[str]:
+    cells = []
+    for kind in ("student", "welch", "paired"):
+        t = tests[kind]
+        if t is None:
+            cells.append("n/a")
+        else:
+            pairs = f", {t.n_a} pairs" if kind == "paired" else ""
+            cells.append(f"t = {t.statistic:.2f}, p = {format_pvalue(t)}{pairs}")
+    return cells
+
+
+def comparison_table(
+    base: Group, cem: Group, metrics: Sequence[str]
+) -> tuple[list[str], dict[str, dict[str, TTest | None]]]:
+    """Two groups side by side with their two-sided t-tests; also returns the tests by metric."""
+    header = [
+        "Metric",
+        f"{model_label(base.model)} (n={len(base.runs)})",
+        f"{model_label(cem.model)} (n={len(cem.runs)})",
+        "Δ",
+        "Student t-test",
+        "Welch t-test",
+        "paired t-test (fold, seed)",
+    ]
+    rows, all_tests = [], {}
+    for m in metrics:
+        a, b = base.summary(m), cem.summary(m)
+        tests = all_ttests(
+            {k: 100 * v for k, v in base.by_key(m).items()}, {k: 100 * v for k, v in cem.by_key(m).items()}
+        )
+        all_tests[m] = tests
+        delta = "–" if a is None or b is None else f"{b.mean - a.mean:+.1f}"
+        rows.append([METRIC_LABELS[m], fmt(a), fmt(b), delta, *_ttest_cells(tests)])
+    return markdown_table(header, rows), all_tests
+
+
+def ic_table(groups: Sequence[Group]) -> list[str]:
+    """Table 4: IC of DAMI vs CEM-DAMI(C) (and of any other model run on those datasets)."""
+    mine = [g for g in groups if g.data in TABLE4_DATASETS]
+    if not mine:
+        names = " or ".join(dataset_label(d) for d in TABLE4_DATASETS)
+        return [f"_No runs on {names}: nothing to compare with Table 4._"]
+    header = ["Model", "Source", "Preset / mode", "Protocol"]
+    for d in TABLE4_DATASETS:
+        header += [f"{dataset_label(d)} n", f"{dataset_label(d)} IC"]
+    rows = []
+    models = model_order(g.model for g in mine)
+    models = [m for m in TABLE4_IC if m in models] + [m for m in models if m not in TABLE4_IC]
+    for model in models:
+        for row, per_data in _our_rows([g for g in mine if g.model == model], mine):
+            for d in TABLE4_DATASETS:
+                g = per_data.get(d)
+                row += [str(len(g.runs)) if g else "0", fmt(g.summary("ic")) if g else "–"]
+            rows.append(row)
+        if model in TABLE4_IC:
+            row = [model_label(model), "paper", "as published", PAPER_PROTOCOL]
+            for d in TABLE4_DATASETS:
+                row += ["", fmt_paper(TABLE4_IC[model].get(d))]
+            rows.append(row)
+    return [
+        *markdown_table(header, rows),
+        "",
+        "IC = FP / (FP + FN) in %: the share of wrong decisions that were transfers.",
+    ]
+
+
+def other_table(groups: Sequence[Group], metrics: Sequence[str]) -> list[str]:
+    """Datasets without published numbers: one row per (dataset, model, setting)."""
+    header = [
+        "Dataset",
+        "Model",
+        "Preset / mode",
+        "Protocol",
+        "n",
+        *(METRIC_LABELS.get(m, m.upper()) for m in metrics),
+    ]
+    rank = model_rank(groups)
+    rows = [
+        [dataset_label(g.data), label(g, groups), g.preset, g.protocol, str(len(g.runs))]
+        + [fmt(g.summary(m)) for m in metrics]
+        for g in sorted(groups, key=lambda g: (g.data, rank[g.model], g.setting))
+    ]
+    return markdown_table(header, rows)
+
+
+def sweep_table(per_data: dict[str, dict[float, Group]], metrics: Sequence[str]) -> list[str]:
+    """Fig. 3's numbers: one row per dataset and eta_c."""
+    header = ["Dataset", "eta_c", "n", *(METRIC_LABELS[m] for m in metrics)]
+    rows = [
+        [dataset_label(d), f"{eta:g}", str(len(g.runs)), *(fmt(g.summary(m)) for m in metrics)]
+        for d, by_eta in per_data.items()
+        for eta, g in by_eta.items()
+    ]
+    return markdown_table(header, rows)
+
+
+def _documented_epochs(model: str) -> int | None:
+    try:
+        return get_spec(model).training.epochs
+    except KeyError:  # a model this installation does not know: show the runs' value alone
+        return None
+
+
+def settings_table(groups: Sequence[Group]) -> list[str]:
+    """One row per (model, dataset, setting): what the runs were trained with."""
+    header = ["Model", "Data", "Setting", "n", "Epochs", "Batch", "LR", "L2", "Steps/epoch", "Threshold"]
+    header.append("Model params (non-default; eta_c per run)")
+    rows = []
+    rank = model_rank(groups)
+    for g in sorted(groups, key=lambda g: (g.data, rank[g.model], g.setting)):
+        t = g.runs[0].training
+        epochs = t.get("epochs")
+        documented = _documented_epochs(g.model)
+        if epochs is None or documented is None or epochs == documented:
+            epochs_cell = "default" if epochs is None else str(epochs)
+        else:
+            epochs_cell = f"**{epochs}** (documented {documented})"
+        params = {k: v for k, v in (t.get("model_params") or {}).items() if k != "eta_c"}
+        rows.append(
+            [
+                model_label(g.model),
+                dataset_label(g.data),
+                f"`{g.setting}`",
+                str(len(g.runs)),
+                epochs_cell,
+                *(("default" if t.get(k) is None else f"{t[k]:g}") for k in TRAINING_FIELDS[1:4]),
+                "all" if t.get("max_steps_per_epoch") is None else str(t["max_steps_per_epoch"]),
+                "–" if t.get("threshold") is None else f"{t['threshold']:g}",
+                ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(params.items())) or "–",
+            ]
+        )
+    return markdown_table(header, rows)
+
+
+def runs_table(records: Sequence[RunRecord]) -> list[str]:
+    header = ["Run", "Model", "Data", "Fold", "Seed", "eta_c", "F1", "Mac.F1", "GT-I", "IC"]
+    rows = [
+        [
+            f"`{r.name}`",
+            r.model,
+            r.data,
+            str(r.fold),
+            str(r.seed),
+            "–" if r.eta_c is None else f"{r.eta_c:g}",
+            *(
+                ("–" if (v := r.value(m)) is None else f"{100 * v:.1f}")
+                for m in ("f1", "macro_f1", "gt_1", "ic")
+            ),
+        ]
+        for r in records
+    ]
+    return markdown_table(header, rows) if rows else ["_No complete runs yet._"]

@@ -1,0 +1,77 @@
+"""`mhch reproduce` and `mhch report`: arguments, exit codes and one-line errors (the work
+itself is tested in tests/experiments)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+
+# The report tests' fake run directories (tests/ has no packages, so add their folder).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from fake_runs import write_report_grid  # noqa: E402
+
+from mhch.experiments.report import build_report  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def grid_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("report") / "out"
+    write_report_grid(out)
+    return out
+
+
+def test_cli_turns_grid_errors_into_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["nosuchmodel"]\n', encoding="utf-8")
+    runner = CliRunner()
+    result = runner.invoke(app, ["reproduce", "--grid", str(bad), "--dry-run", "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "error:" in result.output and "bad.toml" in result.output and "nosuchmodel" in result.output
+    assert "Traceback" not in result.output
+    wrong = runner.invoke(app, ["reproduce", "--profile", "quick", "--seeds", "x", "--dry-run"])
+    assert wrong.exit_code == 2 and "--seeds takes integers" in wrong.output
+    good = tmp_path / "good.toml"
+    good.write_text('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n', encoding="utf-8")
+    executor = runner.invoke(
+        app, ["reproduce", "--grid", str(good), "--executor", "slurm", "--out", str(tmp_path)]
+    )
+    assert executor.exit_code == 2 and "unknown executor 'slurm'" in executor.output
+
+
+def test_report_command(grid_out: Path, tmp_path: Path) -> None:
+    built = build_report(grid_out)
+    runner = CliRunner()
+    before = built.path.read_text(encoding="utf-8")
+    done = runner.invoke(app, ["report", str(grid_out)])
+    assert done.exit_code == 0, done.output
+    assert "15 runs, 3 figures" in done.output
+    assert built.path.read_text(encoding="utf-8") == before  # rebuilt from the same runs: same report
+    missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
+    assert missing.exit_code == 2
+    assert "no runs/ directory" in missing.output
+
+
+def test_dry_run_shows_each_setting_by_its_run_directory_hash(tmp_path: Path) -> None:
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["logreg"]\nseeds = [0, 1]\n[overrides]\nepochs = 1\n',
+        encoding="utf-8",
+    )
+    from mhch.experiments.grid import expand, load_grid
+    from mhch.training.identity import config_hash, identity
+
+    config = expand(load_grid(grid), is_available=lambda _name: True).runs[0].config
+    out = tmp_path / "o"
+    result = CliRunner().invoke(
+        app, ["reproduce", "--grid", str(grid), "--out", str(out), "--dry-run", "--no-calibrate"]
+    )
+    assert result.exit_code == 0, result.output
+    assert f"setting {config_hash(config)}: " + '{"epochs": 1}' in result.output
+    assert identity(config) == {"epochs": 1}
+    assert "2 runs to do (0 complete)" in result.output
+    assert not out.exists()  # a dry run writes nothing
