@@ -1,4 +1,4 @@
-"""The CEM paper's published numbers (Zhong et al., EMNLP 2022; cem.md §8), as data.
+"""The CEM paper's published numbers (Zhong et al., EMNLP 2022; docs/design/cem.md §8), as data.
 
 All values are percentages, exactly as printed. Rows of models mhch implements carry the
 registry name, so the report can put our mean beside the paper's figure. Rows quoted by
@@ -79,7 +79,7 @@ TABLE1 = PaperTable(
     number=1,
     title="Clothing and Makeup1 (DAMI family)",
     datasets=_T1,
-    # Table 1 follows the DAMI paper, whose Mac.F1 is the F1 of macro P and macro R (dami.md §4).
+    # Table 1 follows the DAMI paper, whose Mac.F1 is the F1 of macro P and macro R (docs/design/dami.md §4).
     macro_f1_key="macro_f1_dami",
     rows={
         "HRN": _row(None, (57.3, 73.5, 62.3, 71.8, 76.5), (58.2, 74.1, 62.3, 72.5, 78.1), _T1),
@@ -103,11 +103,12 @@ TABLE3 = PaperTable(
     number=3,
     title="Clothes and Makeup2 (RSSN family)",
     datasets=_T3,
-    # RSSN/CEM code computes sklearn's macro F1 (rssn.md §5).
+    # RSSN/CEM code computes sklearn's macro F1 (docs/design/rssn.md §5).
     macro_f1_key="macro_f1",
     rows={
         "HAN": _row(None, (59.8, 78.7, 71.7, 73.1, 74.0), (54.3, 75.4, 68.5, 70.1, 71.3), _T3),
-        # cem.md §8: the Makeup2 block of this row contradicts itself (likely a transcription error).
+        # docs/design/cem.md §8: the Makeup2 block of this row contradicts itself (likely a
+        # transcription error).
         "BERT+LSTM": _row(None, (60.4, 78.9, 73.4, 74.9, 75.9), (42.2, 84.2, 72.9, 66.4, 77.6), _T3),
         "HEC": _row(None, (59.8, 78.7, 71.2, 72.3, 73.0), (57.1, 76.8, 68.0, 69.5, 70.5), _T3),
         "DialogueRNN": _row(None, (60.8, 79.2, 73.1, 74.6, 75.6), (58.3, 77.4, 68.8, 70.5, 71.6), _T3),

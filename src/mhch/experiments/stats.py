@@ -1,4 +1,4 @@
-"""Summaries and two-sided t-tests over runs (cem.md D16).
+"""Summaries and two-sided t-tests over runs (docs/design/cem.md D16).
 
 Every function takes plain sequences of floats, one per run, so it can be checked by hand.
 A test that is undefined (fewer than two runs a side, or no variance, which makes scipy
