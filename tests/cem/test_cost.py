@@ -64,7 +64,7 @@ def test_code_index_cost_is_half_for_any_distribution() -> None:
     value = cost_loss(torch.softmax(logits, dim=-1), batch, "code_index")
     assert value.item() == pytest.approx(0.5, abs=1e-7)
     value.backward()
-    assert logits.grad.abs().max().item() < 1e-7  # cem.md §0.4: no working cost term
+    assert logits.grad.abs().max().item() < 1e-7  # docs/design/cem.md §0.4: no working cost term
     raw = torch.tensor([[[0.1, 0.2], [0.3, 0.4], [0.0, 0.0]]] * 2)  # unnormalised (code preset)
     assert cost_loss(raw, batch, "code_index").item() == pytest.approx(0.35)
 
@@ -90,7 +90,7 @@ def test_sqrt_weighted_nll_by_hand() -> None:
 
 
 def test_sqrt_weighted_nll_at_zero_probabilities_has_finite_gradient() -> None:
-    # code_final agent turns give p~ = (0, 0): sqrt at 0 would give 0 * inf = NaN (D6)
+    # code_final agent turns give p~ = (0, 0): sqrt at 0 would give 0 * inf = NaN (docs/design/cem.md D6)
     batch = _batch()
     probs = torch.zeros(2, 3, 2, requires_grad=True)
     loss = sqrt_weighted_nll(probs, batch)
@@ -109,7 +109,7 @@ def test_sqrt_weighted_nll_at_zero_probabilities_has_finite_gradient() -> None:
 
 
 def test_sqrt_weighted_nll_on_a_normal_label_peaks_at_e_minus_two() -> None:
-    # cem.md §5.2: without US the normal-label loss is -sqrt(p0) log p0, non-monotone in p0
+    # docs/design/cem.md §5.2: without US the normal-label loss is -sqrt(p0) log p0, non-monotone in p0
     batch = collate([dialogue("n", [("c", [1], 0)])])
 
     def loss(p0: float) -> float:

@@ -210,7 +210,7 @@ def test_on_epoch_start_reaches_the_backbone() -> None:
     assert seen == [3]
 
 
-# ----- the code preset (cem.md §4.2-§5.2) --------------------------------------------------
+# ----- the code preset (docs/design/cem.md §4.2-§5.2) --------------------------------------------------
 def test_code_preset_settings_and_single_phase() -> None:
     model = _cem(preset="code", variant="full")
     s = model.settings
@@ -258,7 +258,7 @@ def test_code_final_forces_agent_turns_normal(norm: str, agent_row: list) -> Non
     expected = (raw[..., 0] * us[..., 0] < raw[..., 1] * us[..., 2])[customers]
     assert torch.equal(out.handoff_probs[..., 1][customers] > out.handoff_probs[..., 0][customers], expected)
     terms = model.loss(out, batch)
-    terms.total.backward()  # the code's NaN at step 0 (cem.md §4.2) is gone with the safe sqrt
+    terms.total.backward()  # the code's NaN at step 0 (docs/design/cem.md §4.2) is gone with the safe sqrt
     assert torch.isfinite(terms.total)
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
@@ -291,7 +291,7 @@ def test_streaming_refuses_non_causal_configurations() -> None:
 
 
 def test_code_cost_term_with_score_user_state() -> None:
-    # cem.md §5.2: with score-mode US, L_c = mean_b (p0 * S0 + p1 * S2) / 2 at t = 1
+    # docs/design/cem.md §5.2: with score-mode US, L_c = mean_b (p0 * S0 + p1 * S2) / 2 at t = 1
     model = _cem(preset="code", variant="full")
     batch = sample_batch()
     out = model(batch)

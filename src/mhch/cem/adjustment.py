@@ -1,10 +1,10 @@
-"""De-neutral soft adjustment of the handoff distribution by the user state (cem.md §4, D4, D5).
+"""De-neutral soft adjustment of the handoff distribution by the user state (docs/design/cem.md §4, D4, D5).
 
 The neutral channel is dropped and the other two rescale (normal, transferable):
   pairing "paper": normal x positive, transferable x negative (the paper's text);
   pairing "code":  normal x negative, transferable x positive (what the code multiplies).
 Normalisation:
-  "renormalise"      p~ = p*m / sum(p*m), i.e. softmax(log p + log m) (D5, paper preset);
+  "renormalise"      p~ = p*m / sum(p*m), i.e. softmax(log p + log m) (docs/design/cem.md D5, paper preset);
   "none"             p~ = p*m, the raw product the code feeds to its loss and argmax;
   "softmax_literal"  p~ = softmax(p*m), the paper's formula read literally (caps a class at ~0.73).
 """

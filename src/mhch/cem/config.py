@@ -1,4 +1,4 @@
-"""CEM hyperparameters and the two presets of cem.md §9.
+"""CEM hyperparameters and the two presets of docs/design/cem.md §9.
 
 ``paper`` (default) is the method as the paper describes it, with the obvious fixes;
 ``code`` is what the authors' code actually trained (the pre-release "score" mode). Every
@@ -61,28 +61,28 @@ class CEMSettings:
         return asdict(self)
 
 
-# cem.md §9 "Preset summary" plus D2-D11.
+# docs/design/cem.md §9 "Preset summary" plus D2-D11.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
-        "pre_epochs": 20,  # D9/D11: 20 of 80 epochs on L_cpre (the April 2022 config)
-        "us_mode": "paper",  # D2: causal running beta over k <= t
-        "us_roles": "all",  # D3: the paper's US uses every utterance
-        "us_length": "dialogue",  # D2: L = dia_len, as the paper writes it
-        "pairing": "paper",  # D4: normal <-> positive, transferable <-> negative
-        "adjust_norm": "renormalise",  # D5
-        "handoff_loss": "nll",  # D6
-        "cost_loss": "mean",  # D8
-        "pretrain_loss": "dialogue",  # D9
+        "pre_epochs": 20,  # docs/design/cem.md D9/D11: 20 of 80 epochs on L_cpre (the April 2022 config)
+        "us_mode": "paper",  # docs/design/cem.md D2: causal running beta over k <= t
+        "us_roles": "all",  # docs/design/cem.md D3: the paper's US uses every utterance
+        "us_length": "dialogue",  # docs/design/cem.md D2: L = dia_len, as the paper writes it
+        "pairing": "paper",  # docs/design/cem.md D4: normal <-> positive, transferable <-> negative
+        "adjust_norm": "renormalise",  # docs/design/cem.md D5
+        "handoff_loss": "nll",  # docs/design/cem.md D6
+        "cost_loss": "mean",  # docs/design/cem.md D8
+        "pretrain_loss": "dialogue",  # docs/design/cem.md D9
     },
     "code": {
-        "pre_epochs": 0,  # D9: the code's pretraining was a no-op, so one phase
-        "us_mode": "score",  # §4.3: what ran before 2022-10-09
+        "pre_epochs": 0,  # docs/design/cem.md D9: the code's pretraining was a no-op, so one phase
+        "us_mode": "score",  # docs/design/cem.md §4.3: what ran before 2022-10-09
         "us_roles": "customer",  # the code's pooling weights only see customers
         "us_length": "dialogue",
-        "pairing": "code",  # §4.2: normal <-> channel 0, transferable <-> channel 2
+        "pairing": "code",  # docs/design/cem.md §4.2: normal <-> channel 0, transferable <-> channel 2
         "adjust_norm": "none",  # raw product, no renormalisation
-        "handoff_loss": "sqrt_weighted",  # §5.2, with D6's safe sqrt
-        "cost_loss": "code_index",  # D8: mean of p~[:, 1, :], the index bug kept
+        "handoff_loss": "sqrt_weighted",  # docs/design/cem.md §5.2, with D6's safe sqrt
+        "cost_loss": "code_index",  # docs/design/cem.md D8: mean of p~[:, 1, :], the index bug kept
         "pretrain_loss": "utterance",  # only logged in the code; unused with pre_epochs 0
     },
 }
@@ -95,7 +95,7 @@ class CEMConfig(ModelConfig):
     ``backbone``: parameters passed to the backbone's own config (used by the registered
     ``cem-*`` names; ignored when a backbone object is handed to ``CEM`` directly).
 
-    ``us_length``: "dialogue" (paper preset default, cem.md D2) uses L = dialogue length in
+    ``us_length``: "dialogue" (paper preset default, docs/design/cem.md D2) uses L = dialogue length in
     beta's exp(k/L), so US_t depends on how long the dialogue will become and the model is
     not causal; "slots" uses the backbone's fixed slot count as L, which is fully causal and
     streamable. A model meant for live serving should be trained with ``us_length="slots"``.
@@ -103,7 +103,7 @@ class CEMConfig(ModelConfig):
     there and such a model is never causal.
 
     ``pre_epochs``: how many epochs (numbered from 1) pretrain the cost simulator; paper preset
-    20 (of 80, D11), code preset 0 (the code's pretraining was a no-op, D9).
+    20 (of 80, docs/design/cem.md D11), code preset 0 (the code's pretraining was a no-op, D9).
     """
 
     # The paper preset's pretraining length; a subclass may set its own (cem-dami-c).

@@ -1,4 +1,4 @@
-"""The cost simulator (cem.md §5, D8, D9): labour cost predicted from the handoff output.
+"""The cost simulator (docs/design/cem.md §5, D8, D9): labour cost predicted from the handoff output.
 
 There is no simulator network: the predicted cost of a dialogue is the sum of its (adjusted)
 transfer probabilities, C^ = sum_t zeta * p~_t(transferable) with zeta = 1, and the true cost
@@ -34,7 +34,7 @@ def true_cost(batch: Batch) -> torch.Tensor:
 
 
 def cost_pretrain_loss(probs: torch.Tensor, batch: Batch, form: str = "dialogue") -> torch.Tensor:
-    """L_cpre, the simulator's supervised pretraining target (D9).
+    """L_cpre, the simulator's supervised pretraining target (docs/design/cem.md D9).
 
     "dialogue": mean_b ((C^_b - C_b) / L_b)^2 over dialogues with labelled utterances, with
     L_b their count (length-normalised so long dialogues do not dominate).
@@ -58,10 +58,11 @@ def cost_pretrain_loss(probs: torch.Tensor, batch: Batch, form: str = "dialogue"
 def cost_loss(probs: torch.Tensor, batch: Batch, form: str = "mean") -> torch.Tensor:
     """L_c, the counterfactual cost the main phase minimises (with weight eta_c).
 
-    "mean" (D8): mean_b (1/L_b) sum_{t < L_b} p~_t(transferable) over every valid utterance.
+    "mean" (docs/design/cem.md D8): mean_b (1/L_b) sum_{t < L_b} p~_t(transferable) over every
+    valid utterance.
     "code_index": the code's mis-indexed mean of p~[:, 1, :], i.e. the second utterance and
     both classes. Without a user state that is the constant 0.5 (zero gradient), so the
-    code's CEM(C) has no working cost term (cem.md §0.4). A batch whose dialogues all have a
+    code's CEM(C) has no working cost term (docs/design/cem.md §0.4). A batch whose dialogues all have a
     single utterance has no second row here (the code's fixed 50 slots always did): the term
     is then 0 with zero gradient.
     """

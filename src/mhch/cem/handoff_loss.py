@@ -1,4 +1,5 @@
-"""The handoff term L_h of CEM: plain masked NLL (paper) or the code's sqrt-weighted NLL (D6)."""
+"""The handoff term L_h of CEM: plain masked NLL (paper) or the code's sqrt-weighted NLL
+(docs/design/cem.md D6)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import torch
 from mhch.data.batching import Batch
 from mhch.models.base import LOG_EPS, dialogue_mean, handoff_nll
 
-SQRT_FLOOR = 1e-12  # D6: sqrt(clamp(x, 1e-12)); sqrt at 0 gives 0 * inf = NaN in backward
+SQRT_FLOOR = 1e-12  # docs/design/cem.md D6: sqrt(clamp(x, 1e-12)); sqrt at 0 gives 0 * inf = NaN in backward
 
 
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
@@ -15,7 +16,7 @@ def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
 
 
 def sqrt_weighted_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """The code's loss (cem.md §5.2), weights not detached:
+    """The code's loss (docs/design/cem.md §5.2), weights not detached:
     l_t = -[y0 * sqrt(1 - p~1) * log(p~0 + 1e-9) + y1 * sqrt(p~0) * log(p~1 + 1e-9)],
     averaged per dialogue over labelled utterances, then over dialogues."""
     scored = batch.mask & (batch.labels >= 0)

@@ -1,6 +1,6 @@
 """User state (US): the user network's local sentiment turned into a per-utterance state.
 
-Modes (cem.md §4, D2):
+Modes (docs/design/cem.md §4, D2):
   paper          US_t = sum_{k<=t} beta_{t,k} s_k with beta_{t,k} = exp(k/L) / sum_{j<=t} exp(j/L)
                  over the kept utterances j <= t: a causal, slightly recency-weighted running mean.
   paper_literal  beta_t = softmax([1/L, ..., t/L, 0, ..., 0]) over the kept utterances, as printed:
