@@ -1,14 +1,15 @@
 """Packed vs padded utterance encoding: what skipping the padding saves, on real data.
 
-DAMI and RSSN take ``packed=True`` (the utterance BiLSTM skips padding: packed sequences at
-inference, length buckets in training; see mhch.models.encoders) or ``packed=False`` (the
-originals' computation: every dialogue padded to all utterance slots, every utterance to the
-full token width, the encoder run over all B x slots rows). This script times, in one run and
-for the same weights and seed:
+DAMI and RSSN skip padding in the utterance BiLSTM (packed sequences at inference, length
+buckets in training; see mhch.models.encoders); mhch.models.reference keeps the originals'
+computation (every dialogue padded to all utterance slots, every utterance to the full token
+width, the encoder run over all B x slots rows) as ``PaddedDAMI`` / ``PaddedRSSN``. This script
+times, in one run and for the same weights and seed:
 
 * one training epoch (forward + loss + backward + Adam step) over the training part of fold 0
   of the public-subset protocol (clothing for DAMI, makeup2 for RSSN), with the model's
-  documented batch size, learning rate, weight decay and truncation (its TrainingDefaults);
+  documented batch size, learning rate and weight decay (its TrainingDefaults) and the model's
+  own truncation (``model.truncation``);
 * inference (eval mode, no grad) over the test fold, at the same batch size;
 
 and checks that packed and padded give the same eval outputs: the max abs difference over the
@@ -33,13 +34,11 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import platform
 import resource
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,11 +49,13 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from mhch.data.batching import Batch, collate
+from mhch.atomic import write_json_atomic
+from mhch.catalog import DataInfo, ModelSpec, get_spec
+from mhch.data.batching import Batch, Truncation, collate
 from mhch.data.registry import LoadedDataset, MissingDataError, load_dataset, resolve_data_dir
-from mhch.data.splits import make_split
+from mhch.data.splits import Split, make_split
 from mhch.models.base import MHCHModel, ModelOutput
-from mhch.models.registry import DataInfo, ModelSpec, get_spec
+from mhch.models.reference import padded_twin
 from mhch.training.data import build_data_info
 from mhch.training.trainer import epoch_order
 
@@ -160,16 +161,26 @@ def load_or_synthesise(name: str, data_dir: Path, console: Console) -> tuple[Loa
         return synth, source
 
 
-def prepare(
-    model_name: str, spec: ModelSpec, data_dir: Path, args: argparse.Namespace, console: Console
-) -> tuple[BenchData, DataInfo]:
+def prepare(model_name: str, data_dir: Path, console: Console) -> tuple[LoadedDataset, str, Split, DataInfo]:
+    """The model's dataset (or its synthetic stand-in), fold FOLD of the split, and its DataInfo."""
     dataset, source = load_or_synthesise(DATASET_OF_MODEL[model_name], data_dir, console)
     split = make_split(dataset, fold=FOLD, n_folds=N_FOLDS)
     info = build_data_info(
         [*split.train, *split.validation, *split.test], dataset.vocab_size, dataset.embeddings
     )
-    defaults = spec.training
-    truncation, size = defaults.truncation_limits(), defaults.batch_size
+    return dataset, source, split, info
+
+
+def collate_batches(
+    dataset: LoadedDataset,
+    source: str,
+    split: Split,
+    spec: ModelSpec,
+    truncation: Truncation,
+    args: argparse.Namespace,
+) -> BenchData:
+    """The trainer's first-epoch batches and the test batches, collated with the model's truncation."""
+    size = spec.training.batch_size
     order = epoch_order(len(split.train), args.seed, 1)  # the trainer's first epoch
     starts = list(range(0, len(order), size))
     full = len(starts)
@@ -177,7 +188,7 @@ def prepare(
         starts = starts[: args.max_batches]
     train = [collate([split.train[i] for i in order[s : s + size]], truncation) for s in starts]
     test = [collate(split.test[s : s + size], truncation) for s in range(0, len(split.test), size)]
-    data = BenchData(
+    return BenchData(
         dataset=dataset.name,
         source=source,
         train_batches=train,
@@ -188,21 +199,18 @@ def prepare(
         n_test=len(split.test),
         train_batches_full=full,
     )
-    return data, info
 
 
 def build_pair(
     spec: ModelSpec, info: DataInfo, seed: int
 ) -> tuple[MHCHModel, MHCHModel, dict[str, torch.Tensor]]:
-    """The packed model from the registry's builder and a padded twin with the same weights."""
+    """The production model from the registry's builder and its padded reference twin
+    (mhch.models.reference) with the same weights."""
     config = spec.config_cls()
     torch.manual_seed(seed)
     packed = spec.build(config, info)
-    padded = type(packed)(config, info.vocab_size, info.embeddings, packed=False)
+    padded = padded_twin(packed)
     initial = {k: v.detach().clone() for k, v in packed.state_dict().items()}
-    padded.load_state_dict(initial)
-    if not packed.packed or padded.packed:
-        raise RuntimeError(f"{spec.name}: the builder did not give packed=True / the twin packed=False")
     return packed, padded, initial
 
 
@@ -297,8 +305,10 @@ def bench_model(
     progress: Callable[[str], None],
 ) -> ModelResult:
     spec = get_spec(model_name)
-    data, info = prepare(model_name, spec, data_dir, args, console)
+    dataset, source, split, info = prepare(model_name, data_dir, console)
     packed, padded, initial = build_pair(spec, info, args.seed)
+    truncation = packed.truncation
+    data = collate_batches(dataset, source, split, spec, truncation, args)
     variants = {"packed": packed, "padded": padded}
     defaults = spec.training
     real, slotted = count_tokens(data.train_batches, packed)
@@ -308,7 +318,7 @@ def bench_model(
         source=data.source,
         mode=str(packed.config.mode),
         batch_size=defaults.batch_size,
-        truncation=defaults.truncation,
+        truncation=(truncation.max_utterances, truncation.max_tokens),
         n_train_dialogues=data.n_train,
         n_test_dialogues=data.n_test,
         train_batches=len(data.train_batches),
@@ -407,19 +417,6 @@ def results_table(results: list[ModelResult]) -> Table:
                 f"{r.ratio(phase, 'cpu'):.2f}x",
             )
     return table
-
-
-def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,18 +6,20 @@ import pytest
 import torch
 from cem_fakes import sample_dialogues
 
+from mhch.catalog import DataInfo, build_model, get_spec
 from mhch.cem import CEM
 from mhch.cem.cost import true_cost
 from mhch.cem.user_state import MissingUserNetworkError
-from mhch.data.batching import DAMI_TRUNCATION, RSSN_TRUNCATION, collate
+from mhch.data.batching import Truncation, collate
 from mhch.data.schema import Dialogue
-from mhch.models.registry import DataInfo, build_model, get_spec
 
 torch.set_num_threads(1)
 
 TINY_RSSN = {"embedding_dim": 8, "rnn_dim": 4, "dense_dim": 8, "attention_size": 4, "heads": 2, "ff_dim": 8}
 TINY_DAMI = {"embedding_dim": 8, "rnn_dim": 4, "dense_dim": 4}
 DATA = DataInfo(vocab_size=20)
+DAMI_TRUNCATION = Truncation(max_utterances=30, max_tokens=50)  # the default backbones' own truncations
+RSSN_TRUNCATION = Truncation(max_utterances=50, max_tokens=64)
 
 
 def _count(model: torch.nn.Module) -> int:
@@ -27,23 +29,26 @@ def _count(model: torch.nn.Module) -> int:
 def test_names_and_training_defaults() -> None:
     for name in ("cem-rssn-u", "cem-rssn-c", "cem-rssn-full"):
         t = get_spec(name).training
-        assert (t.lr, t.weight_decay, t.epochs, t.batch_size, t.selection_metric, t.truncation) == (
+        assert (t.lr, t.weight_decay, t.epochs, t.batch_size, t.selection_metric) == (
             1.5e-3,
             3e-5,
             80,
             32,
             "macro_f1",
-            (50, 64),
         )
+        # CEM collates as its backbone does (the backbone's config decides).
+        assert build_model(name, {"backbone": TINY_RSSN}, DATA)[0].truncation == RSSN_TRUNCATION
+        wider, _ = build_model(name, {"backbone": {**TINY_RSSN, "slots": 40}}, DATA)
+        assert wider.truncation == Truncation(max_utterances=40, max_tokens=64)
     t = get_spec("cem-dami-c").training
-    assert (t.lr, t.weight_decay, t.epochs, t.batch_size, t.selection_metric, t.truncation) == (
+    assert (t.lr, t.weight_decay, t.epochs, t.batch_size, t.selection_metric) == (
         7.5e-3,
         1e-4,
         30,
         128,
         "macro_f1",
-        (30, 50),
     )
+    assert build_model("cem-dami-c", {"backbone": TINY_DAMI}, DATA)[0].truncation == DAMI_TRUNCATION
 
 
 @pytest.mark.parametrize(
@@ -53,7 +58,7 @@ def test_rssn_variants_wrap_the_cem_backbone_without_new_parameters(name: str, v
     torch.manual_seed(0)
     model, config = build_model(name, {"backbone": TINY_RSSN}, DATA)
     assert isinstance(model, CEM) and config.variant == variant and config.preset == "paper"
-    assert model.backbone.config.utterance_vector == "cem"  # cem.md D1
+    assert model.backbone.config.utterance_vector == "cem"  # docs/design/cem.md D1
     backbone, _ = build_model("rssn", {**TINY_RSSN, "utterance_vector": "cem"}, DATA)
     assert _count(model) == _count(backbone)
 

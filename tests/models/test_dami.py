@@ -10,21 +10,24 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from mhch.data.batching import DAMI_TRUNCATION, Batch, collate
+from mhch.catalog import DataInfo, build_model, get_spec
+from mhch.data.batching import Batch, Truncation, collate
 from mhch.data.schema import Dialogue, Handoff, Role, Utterance
 from mhch.models.base import handoff_nll
 from mhch.models.dami import DAMI, DamiConfig, sinusoidal_positions
-from mhch.models.registry import DataInfo, build_model, get_spec
+from mhch.models.reference import PaddedDAMI, padded_twin
 
 torch.set_num_threads(1)
 
 VOCAB = 60
+DAMI_TRUNCATION = Truncation(max_utterances=30, max_tokens=50)  # the default model's own truncation
 TINY = {"embedding_dim": 16, "rnn_dim": 8, "dense_dim": 8}
 
 
 def tiny(seed: int = 0, packed: bool = True, **overrides: object) -> DAMI:
+    """The production model, or (``packed=False``) the padded reference with the same init."""
     torch.manual_seed(seed)
-    return DAMI(DamiConfig(**{**TINY, **overrides}), VOCAB, packed=packed)
+    return (DAMI if packed else PaddedDAMI)(DamiConfig(**{**TINY, **overrides}), VOCAB)
 
 
 def utterance(rng: random.Random, length: int | None = None, role: Role | None = None) -> Utterance:
@@ -55,7 +58,7 @@ def batch_of(ds: list[Dialogue]) -> Batch:
 
 
 def copy_weights(src: DAMI, packed: bool) -> DAMI:
-    dst = DAMI(src.config, VOCAB, packed=packed)
+    dst = (DAMI if packed else PaddedDAMI)(src.config, VOCAB)
     dst.load_state_dict(src.state_dict())
     return dst.eval()
 
@@ -342,7 +345,7 @@ def test_a_few_adam_steps_lower_the_loss() -> None:
     assert after < 0.3 * before, (before, after)
 
 
-TF_OTHERS = 1_078_146  # dami.md §2: every non-embedding parameter of the TF graph
+TF_OTHERS = 1_078_146  # docs/design/dami.md §2: every non-embedding parameter of the TF graph
 TORCH_EXTRA_BIAS = 2 * 4 * 128 + 4 * 128  # bias_hh of the BiLSTM (2 directions) and the dialogue LSTM
 
 
@@ -351,7 +354,7 @@ def count(model: torch.nn.Module) -> int:
 
 
 def test_parameter_count_clothing() -> None:
-    # The table has V + 1 = 2298 rows (min(V=2297, nb_words=8850) + 1): 459,600 in §2.
+    # The table has V + 1 = 2298 rows (min(V=2297, nb_words=8850) + 1): 459,600 in docs/design/dami.md §2.
     model, _ = build_model("dami", {}, DataInfo(vocab_size=2298, has_term_frequency=True, has_pos=True))
     assert model.embedding.weight.numel() == 459_600
     assert TF_OTHERS == 594_944 + 232_448 + 69_632 + 131_584 + 16_384 + 32_896 + 258
@@ -370,11 +373,13 @@ def test_registry_build_and_training_defaults() -> None:
     spec = get_spec("dami")
     t = spec.training
     assert (t.lr, t.weight_decay, t.epochs, t.batch_size, t.selection_metric) == (7.5e-3, 1e-4, 30, 128, "f1")
-    assert t.truncation_limits() == DAMI_TRUNCATION
     table = np.random.default_rng(0).normal(size=(VOCAB - 5, 16))
     table[0] = 1.0  # must still come out zero: it is the padding row
     model, config = build_model("dami", TINY, DataInfo(vocab_size=VOCAB, embeddings=table))
     assert isinstance(model, DAMI) and config.mode == "causal" and model.is_causal
+    assert model.truncation == DAMI_TRUNCATION  # the original's 30 x 50, from the model's config
+    wider, _ = build_model("dami", {**TINY, "slots": 40, "token_slots": 60}, DataInfo(vocab_size=VOCAB))
+    assert wider.truncation == Truncation(max_utterances=40, max_tokens=60)
     weight = model.embedding.weight.detach()
     assert torch.equal(weight[0], torch.zeros(16))
     assert torch.allclose(weight[1 : VOCAB - 5], torch.from_numpy(table[1:]).float())
@@ -431,8 +436,7 @@ def test_real_clothing_forward_and_streaming(data_dir) -> None:
         loss = float(model.loss(out, batch).total)
         assert 0.0 < loss < 5.0
         assert_stream_matches_offline(model, ds[:3])
-        padded = DAMI(model.config, data.vocab_size, packed=False).eval()
-        padded.load_state_dict(model.state_dict())
+        padded = padded_twin(model).eval()
         assert torch.allclose(padded(batch).handoff_probs, out.handoff_probs, atol=1e-5, rtol=0)
 
 

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from mhch.models.encoders import PackedBiLSTM, bucket_bounds
+from mhch.models.reference import padded_bilstm
 
 
 def _inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,7 +43,7 @@ def test_inference_is_packed_and_equals_the_padded_reference() -> None:
     x, lengths = _inputs(1)
     with torch.no_grad():
         packed_out, packed_final = enc(x, lengths)
-        padded_out, padded_final = enc(x, lengths, packed=False)
+        padded_out, padded_final = padded_bilstm(enc, x, lengths)
     assert torch.allclose(packed_out, padded_out, atol=1e-6)
     assert torch.allclose(packed_final, padded_final, atol=1e-6)
 

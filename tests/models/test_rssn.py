@@ -9,23 +9,26 @@ import numpy as np
 import pytest
 import torch
 
-from mhch.data.batching import RSSN_TRUNCATION, collate
+from mhch.catalog import DataInfo, build_model, get_spec
+from mhch.data.batching import Truncation, collate
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 from mhch.models.base import LOG_EPS
-from mhch.models.registry import DataInfo, build_model, get_spec
-from mhch.models.rssn import RSSN, RSSNConfig, WordAttention
+from mhch.models.reference import PaddedRSSN
+from mhch.models.rssn import RSSN, FusedUtteranceHead, RSSNConfig, WordAttention
 
 torch.set_num_threads(1)
 
 TINY = {"embedding_dim": 16, "rnn_dim": 8, "dense_dim": 16, "attention_size": 8, "heads": 2, "ff_dim": 16}
 VOCAB = 60
-TF_PARAMETERS = 1_449_477  # rssn.md §3, without the embedding
+RSSN_TRUNCATION = Truncation(max_utterances=50, max_tokens=64)  # the default model's own truncation
+TF_PARAMETERS = 1_449_477  # docs/design/rssn.md §3, without the embedding
 EXTRA_LSTM_BIASES = 3 * 4 * 128  # bias_hh of the two BiLSTM directions and the MHCH LSTM
 
 
 def tiny_model(seed: int = 0, packed: bool = True, vocab: int = VOCAB, **overrides: object) -> RSSN:
+    """The production model, or (``packed=False``) the padded reference with the same init."""
     torch.manual_seed(seed)
-    return RSSN(RSSNConfig(**{**TINY, **overrides}), vocab, packed=packed)
+    return (RSSN if packed else PaddedRSSN)(RSSNConfig(**{**TINY, **overrides}), vocab)
 
 
 def utterance(rng: random.Random, role: Role | None = None, length: int | None = None) -> Utterance:
@@ -91,7 +94,8 @@ def test_shapes_probabilities_and_edge_cases(mode: str, vector: str) -> None:
         customers = batch.is_customer[b] & batch.mask[b]
         assert torch.all(weights[b][~customers] == 0)
         torch.testing.assert_close(weights[b].sum(), torch.tensor(1.0))
-    # The all-agent dialogue: faithful pools uniformly over all 50 slots (D19), causal over its own 4.
+    # The all-agent dialogue: faithful pools uniformly over all 50 slots (docs/design/rssn.md D19),
+    # causal over its own 4.
     expected = 1 / 50 if mode == "faithful" else 1 / 4
     torch.testing.assert_close(weights[2, :4], torch.full((4,), expected))
 
@@ -113,7 +117,7 @@ def test_word_attention_analytic_padding_matches_full_softmax() -> None:
     expected = (alpha[..., None] * full).sum(1)
     torch.testing.assert_close(got.double(), expected, atol=1e-6, rtol=1e-6)
     assert torch.all(got[1] == 0)  # an empty utterance attends to nothing
-    # Masked variant (D9): softmax over the real tokens only.
+    # Masked variant (docs/design/rssn.md D9): softmax over the real tokens only.
     attention.masked = True
     row = torch.softmax(logits[0, :3], dim=0)
     torch.testing.assert_close(
@@ -138,6 +142,19 @@ def test_packed_equals_padded_in_eval(overrides: dict) -> None:
     a, b = outputs_of(packed, dialogues), outputs_of(padded, dialogues)
     for name in ("handoff_probs", "sentiment_probs", "satisfaction_probs", "pooling_weights"):
         torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-6, rtol=1e-5, msg=name)
+
+
+def test_cem_utterance_vector_on_plain_rssn_is_640_d_with_the_fusion_keys() -> None:
+    # The like-for-like baseline for CEM-RSSN: ``rssn --param utterance_vector=cem``.
+    model, _ = build_model("rssn", {"utterance_vector": "cem"}, DataInfo(vocab_size=12))
+    assert isinstance(model.fusion, FusedUtteranceHead) and model.utterance_dim == 640
+    keys = list(model.state_dict())
+    assert keys.index("fusion.weight") == keys.index("word_attention.context") + 1  # created after it
+    assert "fusion.bias" in keys and model.fusion.weight.shape == (128, 512)
+    assert torch.all(model.fusion.bias == 0)
+    plain, _ = build_model("rssn", {}, DataInfo(vocab_size=12))
+    assert plain.fusion is None and plain.utterance_dim == 512
+    assert not any(k.startswith("fusion.") for k in plain.state_dict())
 
 
 def test_position_weights_are_the_static_softmax_over_50_slots() -> None:
@@ -285,7 +302,7 @@ def test_loss_parts_by_hand() -> None:
     assert terms.parts == pytest.approx(expected, rel=1e-5)
     total = expected["handoff"] + 0.3 * expected["satisfaction"] + 0.5 * expected["sentiment"]
     assert float(terms.total) == pytest.approx(total, rel=1e-5)
-    assert "sentiment" not in tiny_model().loss(out, batch).parts  # off by default (D12)
+    assert "sentiment" not in tiny_model().loss(out, batch).parts  # off by default (docs/design/rssn.md D12)
 
 
 def test_a_few_steps_lower_the_loss() -> None:
@@ -335,14 +352,15 @@ def test_initialisation_follows_tf() -> None:
     model, _ = build_model("rssn", {}, DataInfo(vocab_size=100))
     model.requires_grad_(False)
     lstm = model.token_encoder.forward_rnn
-    bound = math.sqrt(6 / (328 + 512))  # Glorot over TF's joint [200 + 128, 512] kernel (D15)
+    # Glorot over TF's joint [200 + 128, 512] kernel (docs/design/rssn.md D15)
+    bound = math.sqrt(6 / (328 + 512))
     assert (
         float(lstm.weight_ih_l0.abs().max()) <= bound and float(lstm.weight_hh_l0.abs().max()) > 0.95 * bound
     )
     assert torch.all(lstm.bias_ih_l0 == 0)
     assert lstm.bias_hh_l0[128:256].eq(1).all() and lstm.bias_hh_l0[:128].eq(0).all()
     assert float(model.mhch_lstm.weight_ih_l0.abs().max()) <= math.sqrt(6 / (384 + 512))
-    assert float(model.pool_weight.std()) == pytest.approx(1.0, abs=0.05)  # D20: N(0, 1)
+    assert float(model.pool_weight.std()) == pytest.approx(1.0, abs=0.05)  # docs/design/rssn.md D20: N(0, 1)
     assert float(model.word_attention.weight.std()) == pytest.approx(0.1, abs=0.01)
     assert model.ssa_norm.eps == 1e-8 and model.context_block.ff_norm.eps == 1e-8
     assert torch.all(model.sharing.bias == 0)
@@ -353,7 +371,9 @@ def test_registry_entry_and_pretrained_embeddings() -> None:
     assert spec.training.lr == 1.5e-3 and spec.training.weight_decay == 3e-5
     assert spec.training.epochs == 80 and spec.training.batch_size == 128
     assert spec.training.selection_metric == "macro_f1+satisfaction_macro_f1"
-    assert spec.training.truncation_limits() == RSSN_TRUNCATION
+    assert build_model("rssn", TINY, DataInfo(vocab_size=12))[0].truncation == RSSN_TRUNCATION
+    wider, _ = build_model("rssn", {**TINY, "slots": 40}, DataInfo(vocab_size=12))
+    assert wider.truncation == Truncation(max_utterances=40, max_tokens=64)  # --param slots=40
 
     vectors = np.arange(10 * 16, dtype=np.float64).reshape(10, 16) / 100
     model, config = build_model(
@@ -380,7 +400,7 @@ def test_bad_batches_get_clear_errors() -> None:
     with pytest.raises(ValueError, match="9 tokens but RSSN has 8 token slots"):
         model(collate([long]))
     model(collate([long], model.truncation))  # truncating fixes it
-    with pytest.raises(ValueError, match="outside the embedding table"):
+    with pytest.raises(ValueError, match=r"dialogue 'v', utterance 0: token id 12 outside \[0, 10\)"):
         tiny_model(vocab=10)(collate([Dialogue("v", [Utterance(Role.CUSTOMER, [12])])]))
 
 

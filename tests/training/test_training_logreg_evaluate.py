@@ -10,13 +10,13 @@ import pytest
 import torch
 from training_helpers import make_dialogues
 
+from mhch.catalog import DataInfo, build_model, get_spec
 from mhch.data.batching import Truncation, collate
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 from mhch.evaluation.evaluate import evaluate, predict, write_predictions
 from mhch.evaluation.metrics import handoff_metrics
 from mhch.models.base import MHCHModel, ModelOutput
 from mhch.models.logreg import LogisticRegression
-from mhch.models.registry import DataInfo, build_model, get_spec
 
 
 def _utt(role: Role, tokens: list[int], label: int | None = None, sentiment: int | None = None) -> Utterance:

@@ -1,12 +1,12 @@
 """CEM, the Causal-Enhance Module (Zhong et al., EMNLP 2022), as a wrapper around any MHCH model.
 
-CEM adds no parameters (cem.md §0.1). It reads the backbone's output and
+CEM adds no parameters (docs/design/cem.md §0.1). It reads the backbone's output and
   (U) rescales the handoff distribution by a user state built from the backbone's local
       sentiment (mhch.cem.user_state, mhch.cem.adjustment), and/or
   (C) adds the cost simulator's losses on the (adjusted) transfer probabilities (mhch.cem.cost).
 The loss is L = L_h + eta_s L_s + eta_c L_c (+ the backbone's optional sentiment CE); the L2 term is
 the optimiser's coupled weight decay. With the cost part on and ``pre_epochs > 0`` the first
-epochs minimise L_cpre + eta_s L_s instead (D9); the trainer switches phases through
+epochs minimise L_cpre + eta_s L_s instead (docs/design/cem.md D9); the trainer switches phases through
 ``on_epoch_start(epoch)`` with epochs numbered from 1, as the trainer numbers them.
 """
 
@@ -23,7 +23,7 @@ from mhch.cem.cost import cost_loss, cost_pretrain_loss
 from mhch.cem.handoff_loss import handoff_loss
 from mhch.cem.user_state import MissingUserNetworkError, RunningUserState, compute_user_state
 from mhch.data.batching import Batch, Truncation
-from mhch.models.base import LossTerms, MHCHModel, ModelOutput, satisfaction_nll
+from mhch.models.base import LossTerms, MHCHModel, ModelOutput, customer_sentiment_nll, satisfaction_nll
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class CEM(MHCHModel):
         return self.settings.uses_cost and epoch <= self.settings.pre_epochs
 
     def on_epoch_start(self, epoch: int) -> None:
-        """Trainer hook: epochs ``1 .. pre_epochs`` pretrain the cost simulator (D9)."""
+        """Trainer hook: epochs ``1 .. pre_epochs`` pretrain the cost simulator (docs/design/cem.md D9)."""
         self.pretraining = self._in_pretraining(epoch)
         hook = getattr(self.backbone, "on_epoch_start", None)
         if callable(hook):
@@ -157,7 +157,7 @@ class CEM(MHCHModel):
     def _user_network_loss(self, output: ModelOutput, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
         """eta_s * L_s on the backbone's satisfaction head (when it has one), plus the backbone's
         optional customer-sentiment CE, weighted by its config's ``sentiment_loss_weight``
-        (RSSN's D12 option), exactly as the backbone's own loss adds it."""
+        (docs/design/rssn.md D12), exactly as the backbone's own loss adds it."""
         total = output.handoff_probs.new_zeros(())
         parts: dict[str, float] = {}
         if output.satisfaction_probs is not None:
@@ -166,8 +166,6 @@ class CEM(MHCHModel):
             parts["satisfaction"] = float(satisfaction.detach())
         weight = getattr(getattr(self.backbone, "config", None), "sentiment_loss_weight", 0.0)
         if weight and output.sentiment_probs is not None:
-            from mhch.models.rssn import customer_sentiment_nll  # the backbone's own term, reused
-
             sentiment = customer_sentiment_nll(output.sentiment_probs, batch)
             total = total + weight * sentiment
             parts["sentiment"] = float(sentiment.detach())

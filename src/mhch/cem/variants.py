@@ -2,13 +2,16 @@
 
 Each name fixes the backbone and the variant; ``model_params`` are the CEM switches
 (``preset``, ``eta_c``, ...) plus ``backbone: {...}``, the backbone's own parameters.
-The RSSN variants use the 640-d CEM utterance vector (cem.md D1) unless ``backbone``
-says otherwise. DAMI has no user network, so only its cost variant exists.
+The RSSN variants use the 640-d CEM utterance vector (docs/design/cem.md D1;
+``mhch.models.rssn.FusedUtteranceHead``, chosen by the backbone parameter
+``utterance_vector="cem"``) unless ``backbone`` says otherwise. DAMI has no user network, so
+only its cost variant exists.
 
-Training defaults are the paper preset's (cem.md §6, D11, D12: selection on validation handoff
-Macro-F1 for every CEM model, including CEM-DAMI(C), whose DAMI trainer used F1). The code
-preset trained 120 epochs with batch 64; defaults are per model name, so select them on the
-command line: ``mhch train --model cem-rssn-full --param 'preset="code"' --epochs 120 --batch-size 64``
+Training defaults are the paper preset's (docs/design/cem.md §6, D11, D12: selection on
+validation handoff Macro-F1 for every CEM model, including CEM-DAMI(C), whose DAMI trainer used
+F1). The code preset trained 120 epochs with batch 64; defaults are per model name, so select
+them on the command line:
+``mhch train --model cem-rssn-full --param 'preset="code"' --epochs 120 --batch-size 64``
 (or ``epochs``/``batch_size`` in the run config).
 """
 
@@ -21,6 +24,7 @@ from pydantic import ValidationError
 
 from mhch.cem.config import CEMConfig
 from mhch.cem.module import CEM
+from mhch.models import dami, rssn  # the backbones: importing them registers "dami" and "rssn"
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, get_spec, register
 
 
@@ -45,11 +49,9 @@ class CEMDAMICConfig(CEMConfig):
 
 
 # The backbones' documented defaults, with CEM's own batch size (paper: 32 for CEM-RSSN) and
-# selection on validation handoff Macro-F1 (cem.md D12).
-RSSN_TRAINING = get_spec("rssn").training.model_copy(
-    update={"batch_size": 32, "selection_metric": "macro_f1"}
-)
-DAMI_TRAINING = get_spec("dami").training.model_copy(update={"selection_metric": "macro_f1"})
+# selection on validation handoff Macro-F1 (docs/design/cem.md D12).
+RSSN_TRAINING = rssn.TRAINING.model_copy(update={"batch_size": 32, "selection_metric": "macro_f1"})
+DAMI_TRAINING = dami.TRAINING.model_copy(update={"selection_metric": "macro_f1"})
 
 
 def _backbone_config(name: str, backbone: str, config: CEMConfig) -> ModelConfig:

@@ -27,14 +27,13 @@ IGNORE = -100  # label value for "no label here" (padding or unlabelled)
 
 @dataclass(frozen=True)
 class Truncation:
-    """Limits of the original loaders: DAMI 30 x 50, RSSN/CEM 50 x 64."""
+    """How many utterances per dialogue and tokens per utterance a batch keeps. A model's own
+    limits come from its config (``model.truncation``; DAMI 30 x 50, RSSN/CEM 50 x 64 by default)."""
 
     max_utterances: int | None = None
     max_tokens: int | None = None
 
 
-DAMI_TRUNCATION = Truncation(max_utterances=30, max_tokens=50)
-RSSN_TRUNCATION = Truncation(max_utterances=50, max_tokens=64)
 NO_TRUNCATION = Truncation()
 
 

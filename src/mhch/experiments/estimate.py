@@ -107,9 +107,9 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     few validation dialogues, in this process with one torch thread."""
     import torch
 
+    from mhch.catalog import build_model
     from mhch.data.batching import iterate_batches
     from mhch.evaluation.evaluate import evaluate
-    from mhch.models.registry import build_model
     from mhch.training.data import prepare_data
 
     config = config.resolved()
@@ -118,8 +118,8 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     try:
         torch.manual_seed(config.seed)
         data = prepare_data(config)
-        truncation = config.training_defaults().truncation_limits()
         model, _ = build_model(config.model, config.model_params, data.data_info)
+        truncation = model.truncation
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr or 1e-3)
         model.train()
         train = list(data.split.train)

@@ -284,7 +284,7 @@ def _slug(text: str) -> str:
 
 def _model_param_defaults(model: str) -> dict[str, Any]:
     try:
-        from mhch.models.registry import get_spec
+        from mhch.catalog import get_spec
 
         return get_spec(model).config_cls().model_dump(mode="json")
     except Exception:  # an unknown model or one that needs params: keep every given param
@@ -334,7 +334,7 @@ def _make_config(spec: GridSpec, model: str, data: str, fold: int, seed: int, pa
 
 def _check_models(spec: GridSpec) -> None:
     """Unknown model names and invalid model params fail here, before anything runs."""
-    from mhch.models.registry import get_spec
+    from mhch.catalog import get_spec
 
     # A typo in a per-model table would otherwise be ignored without a word.
     for table, models in (("params", spec.params), ("model_overrides", spec.model_overrides)):

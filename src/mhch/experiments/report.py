@@ -571,7 +571,7 @@ def _protocol_notes(groups: Sequence[Group]) -> list[str]:
 
 
 def _documented_epochs(model: str) -> int | None:
-    from mhch.models.registry import get_spec
+    from mhch.catalog import get_spec
 
     try:
         return get_spec(model).training.epochs

@@ -72,6 +72,15 @@ def satisfaction_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
     return -torch.log(probs[has].gather(-1, gold.unsqueeze(-1)).squeeze(-1) + LOG_EPS).mean()
 
 
+def customer_sentiment_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """-log(ℓ_t[gold] + 1e-9) over labelled customer utterances, per dialogue then batch: RSSN's
+    optional local-sentiment term (docs/design/rssn.md D12), which CEM adds the same way."""
+    scored = batch.mask & batch.is_customer & (batch.sentiment != IGNORE)
+    gold = batch.sentiment.clamp(min=0)
+    p_gold = probs.gather(-1, gold.unsqueeze(-1)).squeeze(-1)
+    return dialogue_mean(-torch.log(p_gold + LOG_EPS), scored)
+
+
 def masked_softmax(scores: torch.Tensor, keep: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Softmax with excluded entries set to the originals' finite fill, so a row with
     nothing kept comes out uniform instead of NaN."""

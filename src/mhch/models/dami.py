@@ -1,16 +1,16 @@
 """DAMI (Liu et al., AAAI-21): difficulty-assisted matching inference for handoff prediction.
 
-Layer by layer as in /work/shared/design/dami.md §2 (WeijiaLau/MHCH-DAMI @ 0bc253c):
+Layer by layer as in docs/design/dami.md §2 (WeijiaLau/MHCH-DAMI @ 0bc253c):
 word input [embedding ; positional encoding ; POS one-hot] -> BiLSTM -> role-specific,
 term-frequency-weighted word attention -> utterance vector z_t = [attended ; final state ;
 sentiment] -> matching features against earlier utterances -> unidirectional dialogue LSTM ->
 bilinear context attention -> 2-way softmax.
 
-Decision points of §6 as resolved here:
+Decision points of docs/design/dami.md §6 as resolved here:
   D1  ``mode="causal"`` (default) sends future context-attention slots to the finite fill;
       ``mode="faithful"`` gives them logit 0 like the original, which leaks the future.
-  D2  tokens and utterances beyond 50 / 30 must be cut by the caller (``DAMI_TRUNCATION``);
-      wider batches are rejected.
+  D2  tokens and utterances beyond ``token_slots`` / ``slots`` (50 / 30) must be cut by the
+      caller (collate with ``model.truncation``); wider batches are rejected.
   D3  empty utterances give zero BiLSTM outputs and state (``PackedBiLSTM`` handles them).
   D4  masked softmaxes use the original finite fill, so the branch that does not match the
       role stays uniform over all 50 token slots and adds (sum of outputs) / 50;
@@ -39,12 +39,14 @@ from pydantic import Field
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
-from mhch.data.batching import DAMI_TRUNCATION, Batch, Truncation
+from mhch.data.batching import Batch, Truncation
 from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
-from mhch.models.encoders import PackedBiLSTM, dropout_real, init_lstm_tf_style
+from mhch.models.encoders import PackedBiLSTM, dropout_real
+from mhch.models.layers import check_id_range, init_embedding, init_lstm_per_matrix_glorot, require_causal
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
 SENTIMENT_DIM = 1  # one scalar per utterance
+CAUSAL_LEAK = "DAMI's context attention sees later utterances"  # why faithful mode cannot stream
 
 
 class DamiConfig(ModelConfig):
@@ -105,27 +107,20 @@ class _UtteranceInputs:
 
 
 class DAMI(MHCHModel):
-    """DAMI on a :class:`Batch`. ``packed=False`` runs the original's padded computation (every
-    dialogue padded to ``slots`` utterances of ``token_slots`` tokens); it exists for the
-    benchmark and gives the same outputs as the default in eval mode."""
+    """DAMI on a :class:`Batch`: utterances are encoded flat and packed, so no step runs on
+    padding. The original's padded computation of the same weights is
+    :class:`mhch.models.reference.PaddedDAMI` (benchmark and equivalence tests only)."""
 
-    def __init__(
-        self,
-        config: DamiConfig,
-        vocab_size: int,
-        embeddings: np.ndarray | None = None,
-        packed: bool = True,
-    ) -> None:
+    def __init__(self, config: DamiConfig, vocab_size: int, embeddings: np.ndarray | None = None) -> None:
         super().__init__()
         self.config = config
-        self.packed = packed
         self.is_causal = config.mode == "causal"
         e, h, d, p = config.embedding_dim, config.rnn_dim, config.dense_dim, config.dropout
         word_dim = 2 * e + config.pos_dim
         self.utterance_dim = 2 * h + 2 * h + SENTIMENT_DIM
 
         self.embedding = nn.Embedding(vocab_size, e, padding_idx=0)
-        self._init_embedding(embeddings)
+        init_embedding(self.embedding, embeddings)
         self.register_buffer("positions", sinusoidal_positions(config.token_slots, e), persistent=False)
         self.embedding_dropout = nn.Dropout(p)
         self.utterance_encoder = PackedBiLSTM(
@@ -149,7 +144,7 @@ class DAMI(MHCHModel):
         self.matching = nn.Linear(self.utterance_dim + config.slots, d)
         self.matching_dropout = nn.Dropout(p)
         self.dialogue_rnn = nn.LSTM(d, h, batch_first=True)
-        init_lstm_tf_style(self.dialogue_rnn)
+        init_lstm_per_matrix_glorot(self.dialogue_rnn)
         self.dialogue_dropout = nn.Dropout(p)
         self.context_weight = nn.Parameter(torch.randn(h, h))  # W_d ~ N(0, 1), no bias
         self.combine = nn.Linear(2 * h, d)
@@ -159,48 +154,30 @@ class DAMI(MHCHModel):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def _init_embedding(self, embeddings: np.ndarray | None) -> None:
-        weight = self.embedding.weight
-        rows, dim = weight.shape
-        with torch.no_grad():
-            nn.init.normal_(weight, std=0.1)
-            if embeddings is not None:
-                table = np.asarray(embeddings)
-                if table.ndim != 2 or table.shape[1] != dim:
-                    raise ValueError(
-                        f"pretrained embeddings have shape {table.shape}, expected [V, {dim}] "
-                        f"(embedding_dim={dim})"
-                    )
-                if table.shape[0] > rows:
-                    raise ValueError(
-                        f"pretrained embeddings have {table.shape[0]} rows but vocab_size is {rows}"
-                    )
-                weight[: table.shape[0]] = torch.from_numpy(table.astype(np.float32))
-            weight[0].zero_()
-
     # ------------------------------------------------------------------ offline forward
 
     def forward(self, batch: Batch) -> ModelOutput:
         self._check_batch(batch)
-        slots = self.config.slots
-        bsz, tmax = batch.mask.shape
-        if self.packed:
-            flat = self._encode(self._flat_inputs(batch), packed=True)
-            z = flat.new_zeros(bsz, slots, flat.shape[-1])
-            z[:, :tmax][batch.mask] = flat
-        else:
-            z = self._encode(self._slotted_inputs(batch), packed=False).view(bsz, slots, -1)
-        probs, attention = self._dialogue_forward(z, batch.dialogue_lengths)
+        tmax = batch.max_dialogue_length
+        probs, attention = self._dialogue_forward(self._utterance_grid(batch), batch.dialogue_lengths)
         return ModelOutput(
             handoff_probs=probs[:, :tmax],
             extras={"context_attention": attention[:, :tmax]},
         )
 
     def utterance_vectors(self, batch: Batch) -> torch.Tensor:
-        """z_t for every real utterance of the batch, flat [N, 4H + 1], after dropout (always
-        computed the packed way; streaming uses it too)."""
+        """z_t for every real utterance of the batch, flat [N, 4H + 1], after dropout (streaming
+        uses it too)."""
         self._check_batch(batch)
-        return self._encode(self._flat_inputs(batch), packed=True)
+        return self._encode(self._flat_inputs(batch))
+
+    def _utterance_grid(self, batch: Batch) -> torch.Tensor:
+        """z on the fixed slot grid [B, slots, 4H + 1]; slots past a dialogue's end are zero."""
+        bsz, tmax = batch.mask.shape
+        flat = self._encode(self._flat_inputs(batch))
+        z = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
+        z[:, :tmax][batch.mask] = flat
+        return z
 
     def _check_batch(self, batch: Batch) -> None:
         cfg = self.config
@@ -208,25 +185,11 @@ class DAMI(MHCHModel):
             raise ValueError(
                 f"batch has {batch.max_dialogue_length} utterances x {batch.token_ids.shape[1]} tokens but "
                 f"DAMI has {cfg.slots} x {cfg.token_slots} slots; collate with the model's truncation "
-                f"(mhch.data.batching.DAMI_TRUNCATION or Truncation({cfg.slots}, {cfg.token_slots}))"
+                f"({self.truncation})"
             )
-        vocab = self.embedding.num_embeddings
-        self._check_range(batch, batch.token_ids, vocab, "token id", "vocab_size")
+        check_id_range(batch, batch.token_ids, self.embedding.num_embeddings, "token id", "vocab_size")
         if batch.pos_ids is not None and cfg.use_pos:
-            self._check_range(batch, batch.pos_ids, cfg.pos_dim, "POS id", "pos_dim")
-
-    @staticmethod
-    def _check_range(batch: Batch, ids: torch.Tensor, limit: int, what: str, name: str) -> None:
-        bad = (ids < 0) | (ids >= limit)
-        if not bool(bad.any()):
-            return
-        row = int(bad.any(dim=1).nonzero()[0])
-        b, t = (int(i) for i in batch.mask.nonzero()[row])
-        value = int(ids[row][bad[row]][0])
-        raise ValueError(
-            f"dialogue {batch.dialogue_ids[b]!r}, utterance {t}: {what} {value} outside [0, {limit}) "
-            f"({name} of the model)"
-        )
+            check_id_range(batch, batch.pos_ids, cfg.pos_dim, "POS id", "pos_dim")
 
     def _flat_inputs(self, batch: Batch) -> _UtteranceInputs:
         cfg = self.config
@@ -244,46 +207,20 @@ class DAMI(MHCHModel):
             sentiment=ids.new_zeros(n, dtype=torch.float32) if score is None else score[batch.mask].float(),
         )
 
-    def _slotted_inputs(self, batch: Batch) -> _UtteranceInputs:
-        """The original's layout: B * slots rows of token_slots tokens; empty slots have length 0."""
-        flat = self._flat_inputs(batch)
-        bsz, tmax = batch.mask.shape
-        slots, width = self.config.slots, self.config.token_slots
-        device = batch.mask.device
-        rows = (torch.arange(bsz, device=device)[:, None] * slots + torch.arange(tmax, device=device))[
-            batch.mask
-        ]
-        n_rows, lmax = bsz * slots, flat.token_ids.shape[1]
-
-        def widen(x: torch.Tensor) -> torch.Tensor:
-            out = x.new_zeros((n_rows, width) if x.dim() == 2 else (n_rows,))
-            if x.dim() == 2:
-                out[rows, :lmax] = x
-            else:
-                out[rows] = x
-            return out
-
-        return _UtteranceInputs(
-            token_ids=widen(flat.token_ids),
-            lengths=widen(flat.lengths),
-            term_frequency=widen(flat.term_frequency),
-            pos_ids=widen(flat.pos_ids),
-            is_customer=widen(flat.is_customer),
-            sentiment=widen(flat.sentiment),
-        )
-
-    def _encode(self, inputs: _UtteranceInputs, packed: bool) -> torch.Tensor:
-        """Word input -> BiLSTM -> word attention -> z = [v ; s ; sentiment], [R, 4H + 1].
-        ``packed=False`` expects the slotted layout (rows token_slots wide)."""
+    def _encode(self, inputs: _UtteranceInputs) -> torch.Tensor:
+        """Word input -> BiLSTM -> word attention -> z = [v ; s ; sentiment], [R, 4H + 1]."""
         width = inputs.token_ids.shape[1]
         words = self._word_inputs(inputs.token_ids, inputs.pos_ids)
-        outputs, final = self.utterance_encoder(words, inputs.lengths, packed=packed)
+        outputs, final = self.utterance_encoder(words, inputs.lengths)
         valid = torch.arange(width, device=words.device)[None, :] < inputs.lengths[:, None]
-        if packed:
-            attended = self._attend_real_tokens(words, outputs, valid, inputs)
-        else:
-            attended = self._attend_all_slots(words, outputs, valid, inputs)
-        z = torch.cat([attended, final, inputs.sentiment[:, None].to(final.dtype)], dim=-1)
+        attended = self._attend_real_tokens(words, outputs, valid, inputs)
+        return self._utterance_vector(attended, final, inputs.sentiment)
+
+    def _utterance_vector(
+        self, attended: torch.Tensor, final: torch.Tensor, sentiment: torch.Tensor
+    ) -> torch.Tensor:
+        """z = dropout([v ; s ; sentiment])."""
+        z = torch.cat([attended, final, sentiment[:, None].to(final.dtype)], dim=-1)
         return self.utterance_dropout(z)
 
     def _word_inputs(self, token_ids: torch.Tensor, pos_ids: torch.Tensor) -> torch.Tensor:
@@ -324,22 +261,6 @@ class DAMI(MHCHModel):
             attended = attended + outputs.sum(dim=1) / self.config.token_slots
         return attended
 
-    def _attend_all_slots(
-        self, words: torch.Tensor, outputs: torch.Tensor, valid: torch.Tensor, inputs: _UtteranceInputs
-    ) -> torch.Tensor:
-        """The original: both branches on every token slot, each masked and softmaxed, summed."""
-        difficulty = 1.0 - inputs.term_frequency
-        customer = inputs.is_customer[:, None]
-        agent_logits = self._branch_scores(words, difficulty, customer=False)
-        customer_logits = self._branch_scores(words, difficulty, customer=True)
-        agent_weights = torch.softmax(agent_logits.masked_fill(~valid | customer, MASK_FILL), dim=-1)
-        customer_weights = torch.softmax(customer_logits.masked_fill(~valid | ~customer, MASK_FILL), dim=-1)
-        if self.config.single_branch_attention:
-            weights = torch.where(customer, customer_weights, agent_weights)
-        else:
-            weights = agent_weights + customer_weights
-        return (weights[..., None] * outputs).sum(dim=1)
-
     def _matching_features(self, z: torch.Tensor) -> torch.Tensor:
         """g_t = ReLU(W_g [z_t ; M_t]) with M_t[j] = z_t . z_j for j < t only, [B, slots, D]."""
         slots = z.shape[1]
@@ -354,22 +275,25 @@ class DAMI(MHCHModel):
         slots = z.shape[1]
         g = self._matching_features(z)
         lengths = dialogue_lengths.to(z.device)
-        if self.packed:
-            seq = pack_padded_sequence(g, lengths.cpu(), batch_first=True, enforce_sorted=False)
-            states, _ = pad_packed_sequence(self.dialogue_rnn(seq)[0], batch_first=True, total_length=slots)
-        else:
-            states, _ = self.dialogue_rnn(g)
+        states = self._dialogue_states(g, lengths)
         in_dialogue = torch.arange(slots, device=z.device)[None, :] < lengths[:, None]
         states = self.dialogue_dropout(states * in_dialogue[..., None].to(states.dtype))
 
         logits = states @ self.context_weight @ states.transpose(1, 2)  # e[t, j] = h_t W_d h_j
         logits = logits.masked_fill(~in_dialogue[:, :, None], MASK_FILL)  # query rows past the end
         future = torch.ones(slots, slots, dtype=torch.bool, device=z.device).triu(diagonal=1)
-        # The original zeroes j > t instead of masking it: future states still get weight (D1).
+        # The original zeroes j > t instead of masking it: future states still get weight
+        # (docs/design/dami.md D1).
         logits = logits.masked_fill(future, 0.0 if self.config.mode == "faithful" else MASK_FILL)
         attention = torch.softmax(logits, dim=-1)
         context = torch.bmm(attention, states)
         return self._output(context, states), attention
+
+    def _dialogue_states(self, g: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """Dialogue-LSTM outputs [B, slots, H], packed: no step past a dialogue's end (zero there)."""
+        seq = pack_padded_sequence(g, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        states, _ = pad_packed_sequence(self.dialogue_rnn(seq)[0], batch_first=True, total_length=g.shape[1])
+        return states
 
     def _output(self, context: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         q = self.combine_dropout(torch.relu(self.combine(torch.cat([context, states], dim=-1))))
@@ -378,7 +302,7 @@ class DAMI(MHCHModel):
     # ------------------------------------------------------------------ live streaming
 
     def init_stream(self) -> DamiStreamState:
-        self._require_causal()
+        require_causal(self, CAUSAL_LEAK)
         device = self.context_weight.device
         return DamiStreamState(
             utterance_vectors=torch.zeros(0, self.utterance_dim, device=device),
@@ -389,10 +313,10 @@ class DAMI(MHCHModel):
     def stream_step(self, state: DamiStreamState, utterance: Batch) -> tuple[ModelOutput, DamiStreamState]:
         """Score one new utterance given the cached earlier ones; nothing earlier is re-encoded.
 
-        ``utterance`` is ``collate([Dialogue(id, [u])], DAMI_TRUNCATION)``. Equals the offline
+        ``utterance`` is ``collate([Dialogue(id, [u])], model.truncation)``. Equals the offline
         forward at this position (causal mode only).
         """
-        self._require_causal()
+        require_causal(self, CAUSAL_LEAK)
         if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
             raise ValueError(
                 f"stream_step takes one utterance (B=1, T=1), got B={utterance.batch_size}, "
@@ -431,13 +355,6 @@ class DAMI(MHCHModel):
     def describe(self) -> dict[str, Any]:
         return {"mode": self.config.mode}
 
-    def _require_causal(self) -> None:
-        if not self.is_causal:
-            raise NotImplementedError(
-                "DAMI's context attention sees later utterances: faithful mode is not causal; "
-                "train with mode=causal to serve live"
-            )
-
 
 def build(config: ModelConfig, data: DataInfo) -> DAMI:
     if not isinstance(config, DamiConfig):
@@ -453,7 +370,6 @@ TRAINING = TrainingDefaults(
     epochs=30,
     batch_size=128,
     selection_metric="f1",
-    truncation=(DAMI_TRUNCATION.max_utterances, DAMI_TRUNCATION.max_tokens),
 )
 
 register(

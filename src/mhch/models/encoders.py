@@ -1,30 +1,23 @@
 """Utterance encoders shared by the models: a BiLSTM over the batch's flat utterances that
 runs on packed sequences, so no LSTM step is computed on padding tokens.
 
-``packed=False`` runs the same weights on the padded tensor (the originals' way, with the
-lengths only used to pick outputs); it exists for the packed-vs-padded benchmark and the
-equivalence test, not for training.
+The originals' padded computation of the same weights lives in :mod:`mhch.models.reference`
+(the packed-vs-padded benchmark and the equivalence tests), not here.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
 
 import torch
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
+from mhch.models.layers import init_lstm_per_matrix_glorot
 
-def init_lstm_tf_style(lstm: nn.LSTM, forget_bias: float = 1.0) -> None:
-    """Glorot-uniform kernels, zero biases and TF's +1 forget-gate offset (PyTorch gate
-    order i, f, g, o). The offset sits in ``bias_ih``; ``bias_hh`` starts at zero."""
-    for name, param in lstm.named_parameters():
-        if name.startswith("weight"):
-            nn.init.xavier_uniform_(param)
-        elif name.startswith("bias"):
-            nn.init.zeros_(param)
-            if name.startswith("bias_ih"):
-                hidden = param.shape[0] // 4
-                with torch.no_grad():
-                    param[hidden : 2 * hidden].fill_(forget_bias)
+# (rnn, inputs [N, L, D], lengths [N] >= 1, width L) -> (outputs [N, L, H] zero past each length, last [N, H])
+LSTMRunner = Callable[[nn.LSTM, torch.Tensor, torch.Tensor, int], tuple[torch.Tensor, torch.Tensor]]
 
 
 class PackedBiLSTM(nn.Module):
@@ -36,17 +29,17 @@ class PackedBiLSTM(nn.Module):
 
     The two directions are separate unidirectional LSTMs (the same parameters as one
     bidirectional LSTM). ``separate_direction_inputs`` gives each direction its own
-    input-dropout mask, like two TF ``DropoutWrapper`` cells (RSSN D17); otherwise one
-    shared mask.
+    input-dropout mask, like two TF ``DropoutWrapper`` cells (docs/design/rssn.md D17);
+    otherwise one shared mask.
 
     How padding is kept out of the computation (``training_layout``):
     - inference (no autograd): always packed sequences, no step on padding;
     - training, ``"bucketed"`` (default): rows sorted by length and cut into at most
       ``buckets`` groups, each run only up to its own longest row through the fused (oneDNN)
-      kernel; the steps past a row's length (+40-55% over the real tokens on Clothing and
-      Makeup2 batches, against +1800% for the originals' padding) are discarded. On CPU this
-      is about twice as fast as packed training (PyTorch's packed-LSTM backward runs per step)
-      and five times faster than exact-length buckets (per-call overhead);
+      kernel; the steps past a row's length (a fraction of the real tokens, against many times
+      them for the originals' padding) are discarded. On CPU this is faster than packed
+      training (PyTorch's packed-LSTM backward runs per step) and than exact-length buckets
+      (per-call overhead); see docs/benchmarks.md;
     - training, ``"packed"``: packed sequences, strictly no step on padding, slower.
     All give the same numbers up to float rounding (tested).
     """
@@ -73,29 +66,29 @@ class PackedBiLSTM(nn.Module):
         self.output_dropout = nn.Dropout(output_dropout)
         self.forward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
         self.backward_rnn = nn.LSTM(input_size, hidden_size, batch_first=True)
-        init_lstm_tf_style(self.forward_rnn, forget_bias)
-        init_lstm_tf_style(self.backward_rnn, forget_bias)
+        init_lstm_per_matrix_glorot(self.forward_rnn, forget_bias)
+        init_lstm_per_matrix_glorot(self.backward_rnn, forget_bias)
 
-    def forward(
-        self, inputs: torch.Tensor, lengths: torch.Tensor, packed: bool = True
+    def forward(self, inputs: torch.Tensor, lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.training and torch.is_grad_enabled() and self.training_layout == "bucketed":
+            return self.run_with(partial(_run_bucketed, buckets=self.buckets), inputs, lengths)
+        return self.run_with(_run_packed, inputs, lengths)
+
+    def run_with(
+        self, run: LSTMRunner, inputs: torch.Tensor, lengths: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both directions with ``run`` stepping each LSTM; dropout, reversal and the zeroing of
+        empty rows are the same whatever the layout."""
         width = inputs.shape[1]
         empty = lengths == 0
         # Packing rejects length 0: run empty rows for one step, then zero them (TF gives zeros).
         run_lengths = lengths.clamp(min=1).to(inputs.device)
-        real = _valid(lengths.to(inputs.device), width, torch.bool)
+        real = valid_steps(lengths.to(inputs.device), width, torch.bool)
         fw_in = dropout_real(self.input_dropout, inputs, real)
         bw_in = dropout_real(self.input_dropout, inputs, real) if self.separate else fw_in
         bw_in = _reverse_padded(bw_in, run_lengths)
-        if not packed:
-            run = _run_padded
-        elif self.training and torch.is_grad_enabled() and self.training_layout == "bucketed":
-            run = _run_bucketed
-        else:
-            run = _run_packed
-        kwargs = {"buckets": self.buckets} if run is _run_bucketed else {}
-        fw_out, fw_h = run(self.forward_rnn, fw_in, run_lengths, width, **kwargs)
-        bw_out, bw_h = run(self.backward_rnn, bw_in, run_lengths, width, **kwargs)
+        fw_out, fw_h = run(self.forward_rnn, fw_in, run_lengths, width)
+        bw_out, bw_h = run(self.backward_rnn, bw_in, run_lengths, width)
         outputs = torch.cat([fw_out, _reverse_padded(bw_out, run_lengths)], dim=-1)
         final = torch.cat([fw_h, bw_h], dim=-1)
         keep = (~empty).to(outputs.dtype)
@@ -149,11 +142,13 @@ def _reverse_padded(x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     return x.gather(1, idx[:, :, None].expand_as(x))
 
 
-def _valid(lengths: torch.Tensor, width: int, dtype: torch.dtype) -> torch.Tensor:
+def valid_steps(lengths: torch.Tensor, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """[N, width] mask of the steps before each row's length, as ``dtype``."""
     return (torch.arange(width, device=lengths.device)[None, :] < lengths[:, None]).to(dtype)
 
 
-def _last(outputs: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+def last_step(outputs: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Each row's output at its last real step (step 0 for length 0), [N, H]."""
     idx = (lengths - 1).clamp(min=0)[:, None, None].expand(-1, 1, outputs.shape[-1])
     return outputs.gather(1, idx).squeeze(1)
 
@@ -183,20 +178,11 @@ def _run_bucketed(
         lens = lengths[idx]
         w = int(lens.max())
         o, _ = rnn(x[idx, :w])
-        o = o * _valid(lens, w, o.dtype)[..., None]
+        o = o * valid_steps(lens, w, o.dtype)[..., None]
         pieces_out.append(nn.functional.pad(o, (0, 0, 0, width - w)))
-        pieces_final.append(_last(o, lens))
+        pieces_final.append(last_step(o, lens))
         pieces_idx.append(idx)
     idx = torch.cat(pieces_idx)
     out = out.index_copy(0, idx, torch.cat(pieces_out))
     final = final.index_copy(0, idx, torch.cat(pieces_final))
     return out, final
-
-
-def _run_padded(
-    rnn: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor, width: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The originals' way: step the LSTM over every one of the ``width`` slots and mask."""
-    out, _ = rnn(x)
-    out = out * _valid(lengths, width, out.dtype)[..., None]
-    return out, _last(out, lengths)

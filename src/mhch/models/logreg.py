@@ -12,6 +12,7 @@ from torch import nn
 
 from mhch.data.batching import Batch
 from mhch.models.base import MHCHModel, ModelOutput
+from mhch.models.layers import check_id_range
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
 
@@ -34,12 +35,7 @@ class LogisticRegression(MHCHModel):
         self.bias = nn.Parameter(torch.zeros(1))
 
     def forward(self, batch: Batch) -> ModelOutput:
-        vocab = self.token_weights.num_embeddings
-        if batch.token_ids.numel() and int(batch.token_ids.max()) >= vocab:
-            raise ValueError(
-                f"token id {int(batch.token_ids.max())} is outside the vocabulary of {vocab} ids; "
-                "the model was built for another dataset"
-            )
+        check_id_range(batch, batch.token_ids, self.token_weights.num_embeddings)
         flat_logits = self.token_weights(batch.token_ids).squeeze(-1) + self.bias
         if self.use_role:
             flat_logits = flat_logits + self.role_weight * batch.is_customer[batch.mask].to(flat_logits.dtype)
@@ -57,24 +53,20 @@ class LogisticRegression(MHCHModel):
         return self.forward(utterance), state
 
 
-def _build(config: ModelConfig, data: DataInfo) -> LogisticRegression:
-    assert isinstance(config, LogRegConfig)
+def build(config: ModelConfig, data: DataInfo) -> LogisticRegression:
+    if not isinstance(config, LogRegConfig):
+        raise TypeError(f"logistic regression needs a LogRegConfig, got {type(config).__name__}")
     return LogisticRegression(data.vocab_size, use_role=config.use_role)
 
+
+TRAINING = TrainingDefaults(lr=1e-2, weight_decay=1e-5, epochs=20, batch_size=32, selection_metric="f1")
 
 register(
     ModelSpec(
         name="logreg",
         description="per-utterance logistic regression on token counts and speaker role (causal baseline)",
         config_cls=LogRegConfig,
-        build=_build,
-        training=TrainingDefaults(
-            lr=1e-2,
-            weight_decay=1e-5,
-            epochs=20,
-            batch_size=32,
-            selection_metric="f1",
-            truncation=(None, None),
-        ),
+        build=build,
+        training=TRAINING,
     )
 )

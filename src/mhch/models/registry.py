@@ -1,7 +1,9 @@
-"""Name -> model builder, with validated hyperparameters and documented training defaults.
+"""The register() mechanism: name -> model builder, with validated hyperparameters and documented
+training defaults.
 
-``--model dami`` etc. resolve here. Each entry pairs a pydantic config (the model's own
-hyperparameters, ``mode`` included) with the training defaults from its design doc.
+Each model family module registers its names when imported (``register(ModelSpec(...))``); the
+lookups here see only the families imported so far. Use :mod:`mhch.catalog`, which imports every
+family, to resolve ``--model dami`` etc. This layer imports no model family (and never CEM).
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from mhch.data.batching import NO_TRUNCATION, Truncation
 from mhch.models.base import MHCHModel
 
 
@@ -37,6 +38,9 @@ class ModelConfig(BaseModel):
 
 
 class TrainingDefaults(BaseModel):
+    """A model's documented optimiser settings. How batches are truncated is not here: it is the
+    built model's own ``truncation`` (from its config, e.g. ``slots``)."""
+
     model_config = ConfigDict(extra="forbid")
 
     lr: float
@@ -44,12 +48,7 @@ class TrainingDefaults(BaseModel):
     epochs: int
     batch_size: int
     selection_metric: str  # key of the validation metrics dict, maximised strictly
-    truncation: tuple[int | None, int | None] = (None, None)  # (max utterances, max tokens)
     shuffle_seed_offset: int = 7  # originals reshuffle with random.seed(epoch + 7)
-
-    def truncation_limits(self) -> Truncation:
-        u, t = self.truncation
-        return Truncation(max_utterances=u, max_tokens=t) if (u or t) else NO_TRUNCATION
 
 
 @dataclass(frozen=True)
@@ -76,16 +75,8 @@ def register(spec: ModelSpec) -> ModelSpec:
     return spec
 
 
-def _load_builtin() -> None:
-    # Importing the modules registers their models; kept lazy so `import mhch` stays light.
-    import importlib
-
-    for module in ("mhch.models.dami", "mhch.models.rssn", "mhch.models.logreg", "mhch.cem.variants"):
-        importlib.import_module(module)
-
-
 def get_spec(name: str) -> ModelSpec:
-    _load_builtin()
+    """The spec registered under ``name`` (by a family module already imported)."""
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -94,11 +85,12 @@ def get_spec(name: str) -> ModelSpec:
 
 
 def model_names() -> list[str]:
-    _load_builtin()
+    """Registered names, sorted."""
     return sorted(_REGISTRY)
 
 
 def build_model(name: str, params: dict | None, data: DataInfo) -> tuple[MHCHModel, ModelConfig]:
+    """Validate ``params`` with the model's config class and build it for ``data``."""
     spec = get_spec(name)
     config = spec.config_cls.model_validate(params or {})
     return spec.build(config, data), config

@@ -1,23 +1,26 @@
 """RSSN (Liu et al., EMNLP 2021): a role-selected sharing network that labels handoff per
-utterance and pools customer sentiment into a dialogue satisfaction (design/rssn.md §3-§4).
+utterance and pools customer sentiment into a dialogue satisfaction (docs/design/rssn.md §3-§4).
 
 Layer by layer (S = 50 fixed dialogue slots, W = 64 token slots):
   tokens -> embedding + dropout -> BiLSTM (one input-dropout mask per direction) -> word
-  attention over all W token slots -> u = dropout([a; s]) (512-d; the CEM variant puts
-  tanh(Dense_128([a; s])) in front, 640-d) -> universal context Z = [U; strictly-lower U Uᵀ]
-  -> M (MHCH) and P (SSA) projections -> SSA->MHCH attention -> MHCH LSTM -> handoff y_t;
-  MHCH->SSA attention -> q -> one causal transformer block -> local sentiment ℓ_t ->
-  role-selected pooling z = Σ_t ω_t ℓ_t (dialogue satisfaction).
+  attention over all W token slots -> u = dropout([a; s]) (512-d; ``utterance_vector="cem"``
+  puts tanh(Dense_128([a; s])) in front, 640-d: :class:`FusedUtteranceHead`) -> universal
+  context Z = [U; strictly-lower U Uᵀ] -> M (MHCH) and P (SSA) projections -> SSA->MHCH
+  attention -> MHCH LSTM -> handoff y_t; MHCH->SSA attention -> q -> one causal transformer
+  block -> local sentiment ℓ_t -> role-selected pooling z = Σ_t ω_t ℓ_t (dialogue satisfaction).
 
 ``mode="faithful"`` reproduces the original, whose SSA->MHCH and MHCH->SSA attentions let
-utterance t see later utterances and the padding (D10). ``mode="causal"`` restricts both to
-keys j <= t (SSA->MHCH: valid customer keys only, agent rows get c_t = 0), so every
-per-utterance output depends only on utterances 1..t and the model can be streamed.
+utterance t see later utterances and the padding (docs/design/rssn.md D10). ``mode="causal"``
+restricts both to keys j <= t (SSA->MHCH: valid customer keys only, agent rows get c_t = 0), so
+every per-utterance output depends only on utterances 1..t and the model can be streamed.
 
 PyTorch LSTMs carry two bias vectors where TF has one. Here ``bias_ih`` is TF's trainable
 bias (zero-initialised) and ``bias_hh`` holds TF's constant +1 forget-gate offset, frozen, so
-Adam's coupled L2 never decays the offset (D15) and the trainable parameter count equals
-TF's; the total count is larger by one frozen 4H vector per LSTM direction (3 × 512).
+Adam's coupled L2 never decays the offset (docs/design/rssn.md D15) and the trainable parameter
+count equals TF's; the total count is larger by one frozen 4H vector per LSTM direction (3 × 512).
+
+The original's padded computation of the same weights is :class:`mhch.models.reference.PaddedRSSN`
+(benchmark and equivalence tests only).
 """
 
 from __future__ import annotations
@@ -31,25 +34,30 @@ import torch
 from pydantic import Field, model_validator
 from torch import nn
 
-from mhch.data.batching import IGNORE, Batch, Truncation
+from mhch.data.batching import Batch, Truncation
 from mhch.models.base import (
-    LOG_EPS,
     LossTerms,
     MHCHModel,
     ModelOutput,
-    dialogue_mean,
+    customer_sentiment_nll,
     handoff_nll,
     masked_softmax,
     satisfaction_nll,
 )
 from mhch.models.encoders import PackedBiLSTM, dropout_real
+from mhch.models.layers import (
+    check_id_range,
+    init_embedding,
+    init_lstm_joint_glorot_frozen_forget,
+    require_causal,
+)
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
 FORGET_BIAS = 1.0  # TF LSTMCell / BasicLSTMCell default
 LAYER_NORM_EPS = 1e-8  # the original's hand-written LayerNorm (biased variance)
 WORD_ATTENTION_STD = 0.1  # attention.py: W_w, b_w, u_w ~ N(0, 0.1²)
-POOLING_STD = 1.0  # RSSN.py: W_p, b_p, u_p ~ N(0, 1) (D20)
-EMBEDDING_STD = 0.1  # random embedding rows when no pretrained vectors are given
+POOLING_STD = 1.0  # RSSN.py: W_p, b_p, u_p ~ N(0, 1) (docs/design/rssn.md D20)
+CAUSAL_LEAK = "RSSN's handoff at t attends to later utterances"  # why faithful mode cannot stream
 
 
 class RSSNConfig(ModelConfig):
@@ -65,11 +73,12 @@ class RSSNConfig(ModelConfig):
     slots: int = Field(50, gt=0)  # dialogue slots; also the width of the similarity features
     token_slots: int = Field(64, gt=0)  # token positions the word-attention softmax runs over
     eta_s: float = Field(0.3, ge=0.0)  # satisfaction loss weight
-    sentiment_loss_weight: float = Field(0.0, ge=0.0)  # D12 option; the original has none
-    word_attention_mask: bool = False  # D9 option: softmax over real tokens only
+    sentiment_loss_weight: float = Field(0.0, ge=0.0)  # docs/design/rssn.md D12 option; the original has none
+    word_attention_mask: bool = False  # docs/design/rssn.md D9 option: softmax over real tokens only
     # how training keeps the token BiLSTM off padding (mhch.models.encoders.PackedBiLSTM)
     encoder_training_layout: Literal["bucketed", "packed"] = "bucketed"
-    utterance_vector: Literal["rssn", "cem"] = "rssn"  # "cem": CEM.py's 640-d vector (cem.md §3.1)
+    # "cem": CEM.py's 640-d vector (FusedUtteranceHead, docs/design/cem.md §3.1), also on plain RSSN
+    utterance_vector: Literal["rssn", "cem"] = "rssn"
     mode: Literal["faithful", "causal"] = "faithful"
 
     @model_validator(mode="after")
@@ -77,23 +86,6 @@ class RSSNConfig(ModelConfig):
         if self.dense_dim % self.heads:
             raise ValueError(f"dense_dim ({self.dense_dim}) must be divisible by heads ({self.heads})")
         return self
-
-
-def _init_lstm_like_tf(lstm: nn.LSTM, forget_bias: float = FORGET_BIAS) -> None:
-    """TF's LSTM init: Glorot-uniform over the joint kernel [(input + hidden), 4·hidden],
-    zero trainable bias, and the forget offset as a frozen constant in ``bias_hh`` (D15)."""
-    hidden = lstm.hidden_size
-    bound = math.sqrt(6.0 / (lstm.input_size + hidden + 4 * hidden))
-    with torch.no_grad():
-        for name, param in lstm.named_parameters():
-            if name.startswith("weight"):
-                param.uniform_(-bound, bound)
-            elif name.startswith("bias_ih"):
-                param.zero_()
-            elif name.startswith("bias_hh"):
-                param.zero_()
-                param[hidden : 2 * hidden].fill_(forget_bias)  # PyTorch gate order i, f, g, o
-                param.requires_grad_(False)
 
 
 def _dense(in_features: int, out_features: int) -> nn.Linear:
@@ -111,10 +103,10 @@ def _layer_norm(size: int) -> nn.LayerNorm:
 class WordAttention(nn.Module):
     """e_k = u·tanh(O_k W + b), α = softmax(e), a = Σ_k α_k O_k (attention.py).
 
-    The original's softmax runs over all ``token_slots`` positions with no mask (D9). A
-    padding position has encoder output 0, hence the constant logit c = u·tanh(b); on packed
-    inputs its ``token_slots - n`` copies are added to the denominator analytically instead
-    of being computed (they add nothing to the weighted sum).
+    The original's softmax runs over all ``token_slots`` positions with no mask
+    (docs/design/rssn.md D9). A padding position has encoder output 0, hence the constant logit
+    c = u·tanh(b); on packed inputs its ``token_slots - n`` copies are added to the denominator
+    analytically instead of being computed (they add nothing to the weighted sum).
     """
 
     def __init__(self, input_size: int, attention_size: int, masked: bool) -> None:
@@ -124,32 +116,58 @@ class WordAttention(nn.Module):
         self.bias = nn.Parameter(torch.randn(attention_size) * WORD_ATTENTION_STD)
         self.context = nn.Parameter(torch.randn(attention_size) * WORD_ATTENTION_STD)
 
-    def forward(
-        self, outputs: torch.Tensor, lengths: torch.Tensor, token_slots: int, padded: bool = False
-    ) -> torch.Tensor:
-        """``outputs`` [N, L, D], zero past each row's length -> attended vectors [N, D].
+    def logits(self, outputs: torch.Tensor) -> torch.Tensor:
+        """e [N, L] for encoder outputs [N, L, D]."""
+        return torch.tanh(outputs @ self.weight + self.bias) @ self.context
 
-        ``padded``: ``outputs`` is the original's full [N, token_slots, D] tensor and the
-        softmax runs over it as is; otherwise L may be shorter and padding is analytic."""
-        width = outputs.shape[1]
-        logits = torch.tanh(outputs @ self.weight + self.bias) @ self.context  # [N, L]
-        if padded and not self.masked:
-            weights = torch.softmax(logits, dim=-1)
-        else:
-            real = torch.arange(width, device=outputs.device)[None, :] < lengths[:, None]
-            top = logits.masked_fill(~real, -math.inf).amax(dim=-1)
-            if self.masked:
-                top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # empty rows
-                pad_mass = torch.zeros_like(top)
-            else:
-                pad_logit = torch.tanh(self.bias) @ self.context
-                top = torch.maximum(top, pad_logit)
-                pad_mass = (token_slots - lengths).to(logits.dtype) * torch.exp(pad_logit - top)
-            top = top.detach()  # any shift gives the same softmax; this one avoids overflow
-            expo = torch.where(real, torch.exp(logits - top[:, None]), torch.zeros_like(logits))
-            denominator = _sum_in_order(expo, dim=1) + pad_mass
-            weights = expo / denominator.masked_fill(denominator == 0, 1.0)[:, None]
+    @staticmethod
+    def pool(weights: torch.Tensor, outputs: torch.Tensor) -> torch.Tensor:
+        """a = Σ_k α_k O_k, summed front to back (:func:`_sum_in_order`), [N, D]."""
         return _sum_in_order(weights.unsqueeze(-1) * outputs, dim=1)
+
+    def forward(self, outputs: torch.Tensor, lengths: torch.Tensor, token_slots: int) -> torch.Tensor:
+        """``outputs`` [N, L, D], zero past each row's length -> attended vectors [N, D]; L may
+        be shorter than ``token_slots``, the padding is analytic."""
+        width = outputs.shape[1]
+        logits = self.logits(outputs)  # [N, L]
+        real = torch.arange(width, device=outputs.device)[None, :] < lengths[:, None]
+        top = logits.masked_fill(~real, -math.inf).amax(dim=-1)
+        if self.masked:
+            top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # empty rows
+            pad_mass = torch.zeros_like(top)
+        else:
+            pad_logit = torch.tanh(self.bias) @ self.context
+            top = torch.maximum(top, pad_logit)
+            pad_mass = (token_slots - lengths).to(logits.dtype) * torch.exp(pad_logit - top)
+        top = top.detach()  # any shift gives the same softmax; this one avoids overflow
+        expo = torch.where(real, torch.exp(logits - top[:, None]), torch.zeros_like(logits))
+        denominator = _sum_in_order(expo, dim=1) + pad_mass
+        weights = expo / denominator.masked_fill(denominator == 0, 1.0)[:, None]
+        return self.pool(weights, outputs)
+
+
+class FusedUtteranceHead(nn.Linear):
+    """CEM's utterance vector on RSSN's encoder (docs/design/cem.md §3.1, D1): u = [tanh(W c + b); c]
+    for c = [a; s], 5H = 640-d at the default sizes instead of RSSN's 4H = 512.
+
+    It is CEM's idea but lives here, chosen by ``RSSNConfig.utterance_vector="cem"``, because
+    plain RSSN offers it too (a like-for-like baseline for CEM-RSSN) and the models layer never
+    imports CEM. RSSN creates it at the same point of its ``__init__`` as always (the random
+    init depends on that order) under the name ``fusion``, with the parameters ``weight`` and
+    ``bias`` directly on it, so saved weights keep their keys (``fusion.weight``).
+    """
+
+    def __init__(self, in_features: int, fused_features: int) -> None:
+        super().__init__(in_features, fused_features)  # draws PyTorch's default init, then ...
+        nn.init.xavier_uniform_(self.weight)  # ... Keras' Glorot kernel and zero bias, as _dense
+        nn.init.zeros_(self.bias)
+
+    @property
+    def output_dim(self) -> int:
+        return self.out_features + self.in_features
+
+    def forward(self, vectors: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.tanh(super().forward(vectors)), vectors], dim=-1)
 
 
 def _sum_in_order(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -232,31 +250,20 @@ class RSSNStreamState:
 
 
 class RSSN(MHCHModel):
-    """RSSN over collated batches; scatters flat utterance vectors into ``config.slots`` slots.
+    """RSSN over collated batches; encodes the flat utterances packed and scatters their vectors
+    into ``config.slots`` slots."""
 
-    ``packed=False`` is the original's padded computation (every dialogue padded to all slots,
-    every utterance to ``token_slots`` tokens, the encoder run on all B·slots rows); it is
-    only for the packed-vs-padded benchmark and gives the same outputs in eval mode.
-    """
-
-    def __init__(
-        self,
-        config: RSSNConfig,
-        vocab_size: int,
-        embeddings: np.ndarray | None = None,
-        packed: bool = True,
-    ) -> None:
+    def __init__(self, config: RSSNConfig, vocab_size: int, embeddings: np.ndarray | None = None) -> None:
         super().__init__()
         if vocab_size < 2:
             raise ValueError(f"vocab_size must be >= 2 (padding and unknown ids), got {vocab_size}")
         c = config
         self.config = config
-        self.packed = packed
         self.is_causal = c.mode == "causal"
         hidden, dense = c.rnn_dim, c.dense_dim
 
         self.embedding = nn.Embedding(vocab_size, c.embedding_dim, padding_idx=0)
-        _init_embedding(self.embedding.weight, embeddings)
+        init_embedding(self.embedding, embeddings)
         self.embedding_dropout = nn.Dropout(c.dropout)
         self.token_encoder = PackedBiLSTM(
             c.embedding_dim,
@@ -266,11 +273,12 @@ class RSSN(MHCHModel):
             separate_direction_inputs=True,
             training_layout=c.encoder_training_layout,
         )
-        _init_lstm_like_tf(self.token_encoder.forward_rnn)
-        _init_lstm_like_tf(self.token_encoder.backward_rnn)
+        # Re-initialised the TF way after PackedBiLSTM's own init (the random draws keep this order).
+        init_lstm_joint_glorot_frozen_forget(self.token_encoder.forward_rnn, FORGET_BIAS)
+        init_lstm_joint_glorot_frozen_forget(self.token_encoder.backward_rnn, FORGET_BIAS)
         self.word_attention = WordAttention(2 * hidden, c.attention_size, masked=c.word_attention_mask)
-        self.fusion = _dense(4 * hidden, hidden) if c.utterance_vector == "cem" else None
-        self.utterance_dim = 4 * hidden + (hidden if self.fusion is not None else 0)
+        self.fusion = FusedUtteranceHead(4 * hidden, hidden) if c.utterance_vector == "cem" else None
+        self.utterance_dim = 4 * hidden if self.fusion is None else self.fusion.output_dim
         self.utterance_dropout = nn.Dropout(c.dropout)
 
         self.mhch_projection = _dense(self.utterance_dim + c.slots, dense)
@@ -280,7 +288,7 @@ class RSSN(MHCHModel):
         self.ssa_norm = _layer_norm(dense)  # q_i = LN(p_i + d_i)
 
         self.mhch_lstm = nn.LSTM(dense, hidden, batch_first=True)
-        _init_lstm_like_tf(self.mhch_lstm)
+        init_lstm_joint_glorot_frozen_forget(self.mhch_lstm, FORGET_BIAS)
         self.mhch_dropout = nn.Dropout(c.dropout)
         self.handoff_head = _dense(hidden, 2)
 
@@ -289,7 +297,8 @@ class RSSN(MHCHModel):
         self.pool_weight = nn.Parameter(torch.randn(dense, c.attention_size) * POOLING_STD)
         self.pool_bias = nn.Parameter(torch.randn(c.attention_size) * POOLING_STD)
         self.pool_context = nn.Parameter(torch.randn(c.attention_size) * POOLING_STD)
-        # π_i = softmax(0..S-1)_i, static over the fixed slots whatever the dialogue length (D11).
+        # π_i = softmax(0..S-1)_i, static over the fixed slots whatever the dialogue length
+        # (docs/design/rssn.md D11).
         positions = torch.arange(c.slots, dtype=torch.float32)
         self.register_buffer("position_weights", torch.softmax(positions, dim=0), persistent=False)
 
@@ -346,45 +355,33 @@ class RSSN(MHCHModel):
                 f"batch holds an utterance of {longest} tokens but RSSN has {c.token_slots} token "
                 f"slots; collate with the model's truncation ({self.truncation})"
             )
-        vocab = self.embedding.num_embeddings
-        if batch.token_ids.numel() and int(batch.token_ids.max()) >= vocab:
-            raise ValueError(
-                f"token id {int(batch.token_ids.max())} is outside the embedding table of {vocab} rows; "
-                "the model was built for another vocabulary"
-            )
+        check_id_range(batch, batch.token_ids, self.embedding.num_embeddings)
 
-    def _encode_tokens(self, token_ids: torch.Tensor, lengths: torch.Tensor, padded: bool) -> torch.Tensor:
-        """Token rows [N, L] -> [a; s] [N, 4H]; zero-length rows give zero vectors."""
+    def _embed_tokens(self, token_ids: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """Token rows [N, L] -> embeddings [N, L, E], dropout drawn on real tokens only."""
         real = torch.arange(token_ids.shape[1], device=token_ids.device)[None, :] < lengths[:, None]
-        embedded = dropout_real(self.embedding_dropout, self.embedding(token_ids), real)
-        outputs, final = self.token_encoder(embedded, lengths, packed=not padded)
-        attended = self.word_attention(outputs, lengths, self.config.token_slots, padded=padded)
+        return dropout_real(self.embedding_dropout, self.embedding(token_ids), real)
+
+    def _encode_tokens(self, token_ids: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """Token rows [N, L] -> [a; s] [N, 4H]; zero-length rows give zero vectors."""
+        outputs, final = self.token_encoder(self._embed_tokens(token_ids, lengths), lengths)
+        attended = self.word_attention(outputs, lengths, self.config.token_slots)
         return torch.cat([attended, final], dim=-1)
 
     def _finish_utterances(self, vectors: torch.Tensor) -> torch.Tensor:
-        """[a; s] -> utterance vector u (RSSN) or [tanh(Dense([a; s])); a; s] (CEM), dropped out.
-        Applied to the slot grid: in the CEM variant a padded slot becomes [tanh(b); 0], as in CEM.py."""
+        """[a; s] -> utterance vector u (RSSN) or [tanh(Dense([a; s])); a; s] (CEM's head), dropped
+        out. Applied to the slot grid: with CEM's head a padded slot becomes [tanh(b); 0], as in CEM.py."""
         if self.fusion is not None:
-            vectors = torch.cat([torch.tanh(self.fusion(vectors)), vectors], dim=-1)
+            vectors = self.fusion(vectors)
         return self.utterance_dropout(vectors)
 
     def _utterance_grid(self, batch: Batch) -> torch.Tensor:
         """Utterance vectors on the fixed slot grid [B, S, d_u]; padded slots hold [a; s] = 0."""
-        c = self.config
         bsz, length = batch.mask.shape
-        if self.packed:
-            flat = self._encode_tokens(batch.token_ids, batch.token_lengths, padded=False)
-            grid = flat.new_zeros(bsz, c.slots, flat.shape[-1])
-            grid[:, :length][batch.mask] = flat
-            return self._finish_utterances(grid)
-        # The original's way: every slot and every token position goes through the encoder.
-        width = batch.token_ids.shape[1]
-        ids = batch.token_ids.new_zeros(bsz, c.slots, c.token_slots)
-        ids[:, :length][batch.mask] = nn.functional.pad(batch.token_ids, (0, c.token_slots - width))
-        lengths = batch.token_lengths.new_zeros(bsz, c.slots)
-        lengths[:, :length][batch.mask] = batch.token_lengths
-        flat = self._encode_tokens(ids.view(-1, c.token_slots), lengths.view(-1), padded=True)
-        return self._finish_utterances(flat.view(bsz, c.slots, -1))
+        flat = self._encode_tokens(batch.token_ids, batch.token_lengths)
+        grid = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
+        grid[:, :length][batch.mask] = flat
+        return self._finish_utterances(grid)
 
     def _dialogue(
         self, utterances: torch.Tensor, valid: torch.Tensor, customer: torch.Tensor
@@ -423,7 +420,8 @@ class RSSN(MHCHModel):
         sentiment = torch.softmax(self.sentiment_head(features), dim=-1)
 
         # Role-selected pooling. Faithful: a dialogue without customers pools uniformly over all
-        # slots (D19); causal pools uniformly over its own utterances, so padding never counts.
+        # slots (docs/design/rssn.md D19); causal pools uniformly over its own utterances, so
+        # padding never counts.
         logits = torch.tanh(features @ self.pool_weight + self.pool_bias) @ self.pool_context
         keep = customer
         if causal:
@@ -437,7 +435,7 @@ class RSSN(MHCHModel):
     # --------------------------------------------------------------- streaming
 
     def init_stream(self) -> RSSNStreamState:
-        self._require_causal()
+        require_causal(self, CAUSAL_LEAK)
         ref = self.pool_weight
         dense, heads = self.config.dense_dim, self.config.heads
         empty_heads = ref.new_zeros(1, heads, 0, dense // heads)
@@ -460,7 +458,7 @@ class RSSN(MHCHModel):
         re-encoding earlier ones. Outputs equal the offline causal forward at this position;
         the satisfaction and pooling weight are those of the conversation so far. Call
         ``model.eval()`` first (dropout would otherwise apply). The given state is not changed."""
-        self._require_causal()
+        require_causal(self, CAUSAL_LEAK)
         if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
             raise ValueError(
                 "stream_step takes one new utterance (B=1, T=1), got a batch of "
@@ -475,9 +473,7 @@ class RSSN(MHCHModel):
         self._check_batch(utterance)
         is_customer = bool(utterance.is_customer[0, 0])
 
-        u = self._finish_utterances(
-            self._encode_tokens(utterance.token_ids, utterance.token_lengths, padded=False)
-        )
+        u = self._finish_utterances(self._encode_tokens(utterance.token_ids, utterance.token_lengths))
         similarity = u.new_zeros(1, self.config.slots)
         similarity[0, :t] = state.utterances @ u[0]
         context = torch.cat([u, similarity], dim=-1)
@@ -532,45 +528,20 @@ class RSSN(MHCHModel):
         )
         return output, new_state
 
-    def _require_causal(self) -> None:
-        if not self.is_causal:
-            raise NotImplementedError(
-                "RSSN in faithful mode is not causal (handoff at t attends to later utterances); "
-                "train with mode=causal to serve live"
-            )
 
-
-def customer_sentiment_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """-log(ℓ_t[gold] + 1e-9) over labelled customer utterances, per dialogue then batch (D12)."""
-    scored = batch.mask & batch.is_customer & (batch.sentiment != IGNORE)
-    gold = batch.sentiment.clamp(min=0)
-    p_gold = probs.gather(-1, gold.unsqueeze(-1)).squeeze(-1)
-    return dialogue_mean(-torch.log(p_gold + LOG_EPS), scored)
-
-
-def _init_embedding(weight: torch.Tensor, pretrained: np.ndarray | None) -> None:
-    """Random N(0, 0.1²) rows, the pretrained vectors copied over the first rows, row 0 zero."""
-    rows, dim = weight.shape
-    with torch.no_grad():
-        weight.normal_(0.0, EMBEDDING_STD)
-        if pretrained is not None:
-            vectors = np.asarray(pretrained)
-            if vectors.ndim != 2 or vectors.shape[1] != dim or vectors.shape[0] > rows:
-                raise ValueError(
-                    f"pretrained embeddings have shape {vectors.shape}; RSSN needs [at most {rows} rows, "
-                    f"{dim}] (vocab_size × embedding_dim)"
-                )
-            if not np.isfinite(vectors).all():
-                raise ValueError("pretrained embeddings contain NaN or infinite values")
-            weight[: vectors.shape[0]] = torch.from_numpy(vectors.astype(np.float32))
-        weight[0] = 0.0
-
-
-def build_rssn(config: ModelConfig, data: DataInfo) -> RSSN:
+def build(config: ModelConfig, data: DataInfo) -> RSSN:
     if not isinstance(config, RSSNConfig):
         raise TypeError(f"RSSN needs an RSSNConfig, got {type(config).__name__}")
     return RSSN(config, data.vocab_size, data.embeddings)
 
+
+TRAINING = TrainingDefaults(
+    lr=1.5e-3,
+    weight_decay=3e-5,
+    epochs=80,
+    batch_size=128,
+    selection_metric="macro_f1+satisfaction_macro_f1",
+)
 
 register(
     ModelSpec(
@@ -580,14 +551,7 @@ register(
             "satisfaction; mode=causal for live serving, utterance_vector=cem for CEM's backbone"
         ),
         config_cls=RSSNConfig,
-        build=build_rssn,
-        training=TrainingDefaults(
-            lr=1.5e-3,
-            weight_decay=3e-5,
-            epochs=80,
-            batch_size=128,
-            selection_metric="macro_f1+satisfaction_macro_f1",
-            truncation=(50, 64),
-        ),
+        build=build,
+        training=TRAINING,
     )
 )

@@ -10,7 +10,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from mhch.models.registry import TrainingDefaults, get_spec
+from mhch.catalog import TrainingDefaults, get_spec
 
 
 class RunConfig(BaseModel):

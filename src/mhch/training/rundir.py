@@ -25,9 +25,9 @@ from typing import Any
 from pydantic import ValidationError
 
 import mhch
+from mhch.catalog import DataInfo, ModelConfig, build_model
 from mhch.data.batching import Truncation
 from mhch.models.base import MHCHModel
-from mhch.models.registry import DataInfo, ModelConfig, build_model, get_spec
 from mhch.training.checkpoint import load_weights, read_json, write_json_atomic
 from mhch.training.config import RunConfig
 from mhch.training.data import data_info_from_dict
@@ -172,7 +172,7 @@ def load_run(run_dir: Path) -> LoadedRun:
         metrics = read_json(run_dir / METRICS, "test metrics") if is_complete(run_dir) else None
     except KeyError as err:  # unknown model name from the registry
         raise RunDirError(f"{run_dir}: {err.args[0]}") from None
-    truncation = get_spec(config.model).training.truncation_limits()
+    truncation = model.truncation
     return LoadedRun(
         run_dir=run_dir,
         config=config,

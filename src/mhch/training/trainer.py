@@ -30,11 +30,11 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from mhch.catalog import ModelConfig, build_model
 from mhch.data.batching import Truncation, iterate_batches
 from mhch.data.schema import FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY, Dialogue
 from mhch.evaluation.evaluate import evaluate
 from mhch.models.base import MHCHModel
-from mhch.models.registry import ModelConfig, build_model
 from mhch.training.checkpoint import (
     append_json_line,
     load_checkpoint,
@@ -214,8 +214,8 @@ def _meta(
     model_config: ModelConfig,
     model_mode: str | None,
     selection_metric: str,
+    truncation: Truncation,
 ) -> dict:
-    truncation = config.training_defaults().truncation_limits()
     split = data.split
     return {
         "seed": config.seed,
@@ -341,7 +341,6 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
         return read_json(run_dir / METRICS, "test metrics")
 
     defaults = config.training_defaults()
-    truncation = defaults.truncation_limits()
     selection_metric = defaults.selection_metric
     device = torch.device(config.device)
 
@@ -349,6 +348,7 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
         _seed_everything(config.seed)
         data = prepare_data(config)
         model, model_config = build_model(config.model, config.model_params, data.data_info)
+        truncation = model.truncation  # from the model's own config (e.g. --param slots=40)
         model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
 
@@ -363,7 +363,9 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
                 )
         else:
             mode = _model_mode(model_config, model)
-            write_json_atomic(meta_path, _meta(config, data, model_config, mode, selection_metric))
+            write_json_atomic(
+                meta_path, _meta(config, data, model_config, mode, selection_metric, truncation)
+            )
         if not (run_dir / CONFIG).exists():
             write_json_atomic(run_dir / CONFIG, _config_dict(config))
         if data.vocab is not None and not (run_dir / VOCAB).exists():
