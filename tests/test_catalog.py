@@ -1,0 +1,44 @@
+"""mhch.catalog: every model family in one place, and a models layer that never imports CEM."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from mhch import catalog
+from mhch.models import registry
+
+MODELS_DIR = Path(__file__).resolve().parents[1] / "src" / "mhch" / "models"
+
+
+def test_catalog_lists_every_family() -> None:
+    assert catalog.model_names() == [
+        "cem-dami-c",
+        "cem-rssn-c",
+        "cem-rssn-full",
+        "cem-rssn-u",
+        "dami",
+        "logreg",
+        "rssn",
+    ]
+    assert catalog.get_spec is registry.get_spec and catalog.build_model is registry.build_model
+    for name in catalog.model_names():
+        spec = catalog.get_spec(name)
+        assert spec.is_cem == name.startswith("cem-")
+        assert spec.backbone in (None, "dami", "rssn")
+
+
+def test_the_models_layer_does_not_import_cem() -> None:
+    modules = ", ".join(
+        f"mhch.models.{m}"
+        for m in ("base", "registry", "layers", "encoders", "dami", "rssn", "logreg", "reference")
+    )
+    above = "('mhch.cem', 'mhch.catalog')"
+    code = f"import sys, {modules}; print(sorted(m for m in sys.modules if m.startswith({above})))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
+    cem_import = re.compile(r"^\s*(from|import)\s+mhch\.cem|[\"']mhch\.cem|importlib", re.MULTILINE)
+    for source in MODELS_DIR.glob("*.py"):  # no import statement, lazy or by string
+        assert not cem_import.search(source.read_text()), source.name
