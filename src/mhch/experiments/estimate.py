@@ -81,7 +81,7 @@ class GridEstimate:
 
 def family(model: str) -> str:
     """The backbone a model's cost is dominated by (CEM adds no parameters)."""
-    from mhch.models.registry import get_spec
+    from mhch.catalog import get_spec
 
     try:
         spec = get_spec(model)
@@ -110,9 +110,9 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     few validation dialogues, in this process with one torch thread."""
     import torch
 
+    from mhch.catalog import build_model
     from mhch.data.batching import iterate_batches
     from mhch.evaluation.evaluate import evaluate
-    from mhch.models.registry import build_model
     from mhch.training.data import prepare_data
 
     config = config.resolved()
@@ -121,8 +121,8 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     try:
         torch.manual_seed(config.seed)
         data = prepare_data(config)
-        truncation = config.training_defaults().truncation_limits()
         model, _ = build_model(config.model, config.model_params, data.data_info)
+        truncation = model.truncation
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr or 1e-3)
         model.train()
         train = list(data.split.train)

@@ -17,7 +17,7 @@ from typing import Any
 
 from mhch.experiments.paper_numbers import PAPER_ETA_C
 from mhch.experiments.stats import Summary, summarize
-from mhch.models.registry import get_spec
+from mhch.catalog import get_spec
 from mhch.training.identity import setting_id
 from mhch.training.rundir import CONFIG, META, METRICS
 

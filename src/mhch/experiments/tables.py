@@ -22,7 +22,7 @@ from mhch.experiments.paper_numbers import (
 )
 from mhch.experiments.records import TRAINING_FIELDS, Group, RunRecord
 from mhch.experiments.stats import Summary, TTest, all_ttests, format_pvalue
-from mhch.models.registry import get_spec
+from mhch.catalog import get_spec
 
 
 def fmt(summary: Summary | None) -> str:
