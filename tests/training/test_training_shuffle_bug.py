@@ -9,7 +9,8 @@ import pytest
 from training_helpers import make_dialogues
 
 from mhch.data.batching import collate
-from mhch.training.trainer import dami_feature_sources, dami_misaligned_epoch, epoch_order
+from mhch.training.dami_shuffle import dami_feature_sources, dami_misaligned_epoch
+from mhch.training.trainer import epoch_order
 
 
 def original_loader_rows(n: int, seed: int, epoch: int) -> tuple[list[int], np.ndarray]:

@@ -19,7 +19,8 @@ from mhch.models.registry import ModelSpec, TrainingDefaults
 from mhch.training.config import RunConfig
 from mhch.training.data import split_part_for_run
 from mhch.training.rundir import RunDirError, is_complete, load_run
-from mhch.training.trainer import RunConfigMismatch, selection_value, train_run
+from mhch.training.selection import selection_value
+from mhch.training.trainer import RunConfigMismatch, train_run
 
 
 def _config(data: Path | str, **overrides: object) -> RunConfig:

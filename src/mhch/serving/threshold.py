@@ -153,7 +153,7 @@ def choose_threshold(
 
 def save_threshold(run_dir: Path, choice: ThresholdChoice, split: str = "validation") -> Path:
     """Record the choice in RUN/threshold.json (atomically)."""
-    from mhch.training.checkpoint import write_json_atomic
+    from mhch.atomic import write_json_atomic
 
     path = Path(run_dir) / THRESHOLD_FILE
     record = {

@@ -1,7 +1,9 @@
-"""Atomic files of a run directory: JSON, safetensors weights and the resume checkpoint.
+"""Binary files of a run directory: safetensors weights, the resume checkpoint and the RNG
+states it holds; reading a run's JSON files with errors that name them.
 
-Every writer goes through a temp file in the destination folder and ``os.replace``, so a
-run killed mid-write leaves either the old file or the new one, never half of one.
+The writers go through :mod:`mhch.atomic`, so a run killed mid-write leaves either the old
+file or the new one, never half of one.
+
 The resume checkpoint holds only tensors, numbers, strings and containers, so it loads
 with ``torch.load(weights_only=True)`` and never unpickles arbitrary objects.
 """
@@ -9,53 +11,15 @@ with ``torch.load(weights_only=True)`` and never unpickles arbitrary objects.
 from __future__ import annotations
 
 import json
-import os
 import random
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-
-def _write_atomic(path: Path, write: Callable[[IO[bytes]], None]) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    _write_atomic(path, lambda handle: handle.write(data))
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    text = json.dumps(obj, indent=2, ensure_ascii=False, allow_nan=True) + "\n"
-    write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def write_lines_atomic(path: Path, records: list[dict[str, Any]]) -> None:
-    """Rewrite a JSON Lines file in one piece (used when resuming, to drop partial history)."""
-    text = "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in records)
-    write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def append_json_line(path: Path, record: dict[str, Any]) -> None:
-    with open(path, "a", encoding="utf-8") as handle:
-        handle.write(json.dumps(record, ensure_ascii=False) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
+from mhch.atomic import atomic_path, write_atomic
 
 
 def read_json(path: Path, what: str) -> Any:
@@ -67,18 +31,11 @@ def read_json(path: Path, what: str) -> Any:
         raise ValueError(f"{path}: {what} is not valid JSON ({err})") from None
 
 
-def save_weights_atomic(path: Path, state: dict[str, torch.Tensor]) -> None:
-    """safetensors needs a file name, so save to a temp name beside ``path`` and rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+def save_weights(path: Path, state: dict[str, torch.Tensor]) -> None:
+    """Write ``state`` as safetensors, atomically (safetensors needs a file name)."""
+    with atomic_path(path) as tmp:
         # safetensors refuses shared or non-contiguous storage: give it plain copies.
-        save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items()}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items()}, str(tmp))
 
 
 def load_weights(path: Path) -> dict[str, torch.Tensor]:
@@ -126,7 +83,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    _write_atomic(path, lambda handle: torch.save(payload, handle))
+    write_atomic(path, lambda handle: torch.save(payload, handle))
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

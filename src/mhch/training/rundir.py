@@ -28,7 +28,7 @@ import mhch
 from mhch.data.batching import Truncation
 from mhch.models.base import MHCHModel
 from mhch.models.registry import DataInfo, ModelConfig, build_model, get_spec
-from mhch.training.checkpoint import load_weights, read_json, write_json_atomic
+from mhch.training.checkpoint import load_weights, read_json
 from mhch.training.config import RunConfig
 from mhch.training.data import data_info_from_dict
 
@@ -46,7 +46,6 @@ __all__ = [
     "code_version",
     "is_complete",
     "load_run",
-    "write_json_atomic",
 ]
 
 CONFIG = "config.json"

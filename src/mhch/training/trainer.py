@@ -1,14 +1,16 @@
 """Train one run: seeded, resumable, with per-epoch validation and best-epoch selection.
 
-The checkpoint written after every epoch is the single source of truth for resuming: it
-holds the model, the optimiser, every RNG state, the selection state and the epoch history,
-so a run killed at any point and started again ends with the same weights and metrics as
-an uninterrupted one. The epoch order comes from ``random.Random(seed + epoch)`` with
-epochs counted from 1 (seed 7 gives the originals' ``random.seed(epoch + 7)``).
+``train_run`` reads as three steps: open the run (seed, data, model, optimiser, run files,
+and the resume checkpoint if there is one), train the remaining epochs, and finish (test
+the selected weights). The checkpoint written after every epoch is the single source of
+truth for resuming: it holds the model, the optimiser, every RNG state, the selection state
+and the epoch history, so a run killed at any point and started again ends with the same
+weights and metrics as an uninterrupted one. The epoch order comes from
+``random.Random(seed + epoch)`` with epochs counted from 1 (seed 7 gives the originals'
+``random.seed(epoch + 7)``).
 
-Selection follows dami.md D11 (also the RSSN trainer): the best value starts at 0, a
-later epoch replaces it only when strictly greater, and if no epoch ever beats 0 the
-last epoch is selected.
+Selection (:mod:`mhch.training.selection`) follows docs/design/dami.md D11; the optional
+reproduction of DAMI's shuffle bug is in :mod:`mhch.training.dami_shuffle`.
 """
 
 from __future__ import annotations
@@ -18,9 +20,9 @@ import math
 import os
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -28,25 +30,24 @@ from typing import Any
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
+from mhch.atomic import append_json_line, write_json_atomic, write_lines_atomic
 from mhch.data.batching import Truncation, iterate_batches
-from mhch.data.schema import FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY, Dialogue
+from mhch.data.schema import Dialogue
 from mhch.evaluation.evaluate import evaluate
 from mhch.models.base import MHCHModel
 from mhch.models.registry import ModelConfig, build_model
 from mhch.training.checkpoint import (
-    append_json_line,
     load_checkpoint,
     read_json,
     rng_state,
     save_checkpoint,
-    save_weights_atomic,
+    save_weights,
     set_rng_state,
-    write_json_atomic,
-    write_lines_atomic,
 )
 from mhch.training.config import RunConfig
+from mhch.training.dami_shuffle import dami_misaligned_epoch
 from mhch.training.data import PreparedData, data_info_to_dict, prepare_data
 from mhch.training.rundir import (
     BEST_WEIGHTS,
@@ -60,16 +61,11 @@ from mhch.training.rundir import (
     code_version,
     is_complete,
 )
-
-SELECTION_START = 0.0  # dami.md D11: the originals' best-so-far starts at 0
+from mhch.training.selection import Selection, selection_value
 
 
 class RunConfigMismatch(RunDirError):
     """The run directory holds a run with another config."""
-
-
-# ---------------------------------------------------------------------------------------
-# Epoch order and the DAMI shuffle bug
 
 
 def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
@@ -80,91 +76,14 @@ def epoch_order(n: int, seed: int, epoch: int) -> list[int]:
     return order
 
 
-def dami_feature_sources(order: Sequence[int]) -> list[int]:
-    """dami.md §3 "Data order": after the original's aliased in-place slice assignment,
-    TF/sentiment row i holds original row f(i), f(i) = π(i) if π(i) >= i else f(π(i))."""
-    sources: list[int] = []
-    for i, p in enumerate(order):
-        # p < i means row p was already overwritten, with row f(p), before row i copied it.
-        sources.append(p if p >= i else sources[p])
-    return sources
-
-
-def _donor_features(receiver: Dialogue, donor: Dialogue) -> Dialogue:
-    """``receiver`` with the TF and sentiment-score features of ``donor``, position by
-    position, as the original's [N, 30, 50] / [N, 30] rows would pair them (zeros where the
-    donor has no utterance or no token there)."""
-    utterances = []
-    for t, u in enumerate(receiver.utterances):
-        source = donor.utterances[t] if t < len(donor.utterances) else None
-        features = dict(u.features)
-        if FEATURE_TERM_FREQUENCY in features:
-            width = len(features[FEATURE_TERM_FREQUENCY])
-            donor_tf = [] if source is None else list(source.features.get(FEATURE_TERM_FREQUENCY, []))[:width]
-            features[FEATURE_TERM_FREQUENCY] = donor_tf + [0.0] * (width - len(donor_tf))
-        if FEATURE_SENTIMENT_SCORE in features:
-            value = None if source is None else source.features.get(FEATURE_SENTIMENT_SCORE)
-            features[FEATURE_SENTIMENT_SCORE] = 0.0 if value is None else value
-        utterances.append(replace(u, features=features))
-    return replace(receiver, utterances=utterances)
-
-
-def dami_misaligned_epoch(dialogues: Sequence[Dialogue], order: Sequence[int]) -> list[Dialogue]:
-    """The epoch's dialogue list in ``order`` with TF/sentiment features taken from the
-    rows the original's buggy shuffle leaves there (dami.md D13)."""
-    sources = dami_feature_sources(order)
-    return [
-        dialogues[p] if sources[i] == p else _donor_features(dialogues[p], dialogues[sources[i]])
-        for i, p in enumerate(order)
-    ]
-
-
-# ---------------------------------------------------------------------------------------
-# Selection
-
-
-def selection_value(metrics: dict[str, float], selection_metric: str) -> float:
-    """The metric (or '+'-joined sum of metrics) an epoch is selected by."""
-    total = 0.0
-    for key in selection_metric.split("+"):
-        key = key.strip()
-        if key not in metrics:
-            raise ValueError(
-                f"selection metric {key!r} is not among the validation metrics "
-                f"({', '.join(sorted(metrics))}); does the validation data carry its labels?"
-            )
-        total += float(metrics[key])
-    return total
-
-
-class _Selection:
-    """Best epoch so far and a copy of its weights (kept in the checkpoint too, so the
-    selected weights survive a kill at any point)."""
-
-    def __init__(self) -> None:
-        self.value = SELECTION_START
-        self.epoch: int | None = None
-        self.state: dict[str, torch.Tensor] | None = None
-
-    def offer(self, epoch: int, value: float, model: torch.nn.Module, is_last: bool) -> bool:
-        """Strictly better than the best so far; or the D11 fallback: the last epoch when
-        nothing ever beat the start value."""
-        if value > self.value or (self.epoch is None and is_last):
-            self.value, self.epoch = value, epoch
-            self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            return True
-        return False
-
-    def to_checkpoint(self) -> dict[str, Any]:
-        return {"best_value": self.value, "best_epoch": self.epoch, "best_state": self.state}
-
-    @classmethod
-    def from_checkpoint(cls, payload: dict[str, Any]) -> _Selection:
-        selection = cls()
-        selection.value = float(payload["best_value"])
-        selection.epoch = None if payload["best_epoch"] is None else int(payload["best_epoch"])
-        selection.state = payload["best_state"]
-        return selection
+def _epoch_dialogues(
+    train: Sequence[Dialogue], order: list[int], dami_shuffle_bug: bool
+) -> tuple[Sequence[Dialogue], list[int] | None]:
+    """The dialogues of one epoch and the order to batch them in (None: as listed). With the
+    DAMI shuffle bug the list comes already in epoch order, with the mis-paired features."""
+    if dami_shuffle_bug:
+        return dami_misaligned_epoch(train, order), None
+    return train, order
 
 
 # ---------------------------------------------------------------------------------------
@@ -200,28 +119,21 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
     )
 
 
-def _model_mode(model_config: ModelConfig, model: torch.nn.Module) -> str | None:
-    """The model's mode; a wrapper without one of its own (CEM) has its backbone's."""
-    mode = getattr(model_config, "mode", None)
-    if mode is None:
-        mode = getattr(getattr(getattr(model, "backbone", None), "config", None), "mode", None)
-    return mode
-
-
 def _meta(
     config: RunConfig,
     data: PreparedData,
     model_config: ModelConfig,
-    model_mode: str | None,
+    model: MHCHModel,
     selection_metric: str,
 ) -> dict:
     truncation = config.training_defaults().truncation_limits()
+    description = model.describe()
     split = data.split
     return {
         "seed": config.seed,
         "model": config.model,
-        "model_mode": model_mode,
-        "model_preset": getattr(model_config, "preset", None),
+        "model_mode": description["mode"],
+        "model_preset": description.get("preset"),
         "model_config": _json_roundtrip(model_config.model_dump(mode="json")),
         "data": data.dataset_name,
         "data_format": data.dataset_format,
@@ -242,7 +154,7 @@ def _meta(
 
 
 @contextmanager
-def _deterministic(device: torch.device) -> Any:
+def _deterministic(device: torch.device) -> Iterator[None]:
     """Deterministic kernels for the duration of a run on an accelerator (restored
     afterwards: the flag is process-wide). CPU kernels of the ops the models use are
     deterministic already, and setting the flag costs seconds (it imports torch._inductor),
@@ -281,30 +193,132 @@ def _progress(enabled: bool) -> Progress:
 
 
 # ---------------------------------------------------------------------------------------
-# Training
+# Opening a run: fresh or resumed
+
+
+@dataclass
+class _Run:
+    """An opened run: what its epochs share, and where it stands (epochs done, selection,
+    history), fresh or restored from the checkpoint."""
+
+    config: RunConfig  # resolved: epochs, batch_size, lr and weight_decay are set
+    run_dir: Path
+    data: PreparedData
+    model: MHCHModel
+    optimizer: torch.optim.Optimizer
+    truncation: Truncation
+    selection_metric: str
+    device: torch.device
+    completed_epochs: int = 0
+    selection: Selection = field(default_factory=Selection)
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _write_run_files(
+    run_dir: Path,
+    config: RunConfig,
+    data: PreparedData,
+    model_config: ModelConfig,
+    model: MHCHModel,
+    selection_metric: str,
+) -> None:
+    """meta.json, config.json and vocab.json, written once; a resumed run must see the data
+    it started with."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = run_dir / META
+    if meta_path.exists():
+        saved_meta = read_json(meta_path, "run metadata")
+        if saved_meta.get("data_fingerprint") != data.fingerprint:
+            raise RunConfigMismatch(
+                f"{run_dir}: the data changed since this run started (fingerprint "
+                f"{saved_meta.get('data_fingerprint')} -> {data.fingerprint}); refusing to resume"
+            )
+    else:
+        write_json_atomic(meta_path, _meta(config, data, model_config, model, selection_metric))
+    if not (run_dir / CONFIG).exists():
+        write_json_atomic(run_dir / CONFIG, _config_dict(config))
+    if data.vocab is not None and not (run_dir / VOCAB).exists():
+        data.vocab.save(run_dir / VOCAB)
+
+
+def _resume(run: _Run) -> None:
+    """Restore model, optimiser, RNG states, selection and history from the checkpoint, or
+    clear what an attempt that never checkpointed left behind."""
+    run_dir = run.run_dir
+    if not (run_dir / CHECKPOINT).exists():
+        for stale in (EPOCHS, BEST_WEIGHTS):
+            (run_dir / stale).unlink(missing_ok=True)
+        return
+    state = load_checkpoint(run_dir / CHECKPOINT)
+    run.model.load_state_dict(state["model"])
+    run.optimizer.load_state_dict(state["optimizer"])
+    set_rng_state(state["rng"])
+    run.completed_epochs = int(state["epoch"])
+    run.selection = Selection.from_checkpoint(state)
+    run.history = json.loads(state["history_json"])
+    # A kill after the checkpoint but before these writes leaves them stale: redo them.
+    write_lines_atomic(run_dir / EPOCHS, run.history)
+    if run.selection.state is not None:
+        save_weights(run_dir / BEST_WEIGHTS, run.selection.state)
+
+
+def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
+    """Seed, prepare the data, build the model and optimiser, write the run files, resume."""
+    assert config.lr is not None and config.weight_decay is not None
+    defaults = config.training_defaults()
+    truncation = defaults.truncation_limits()
+    _seed_everything(config.seed)
+    data = prepare_data(config)
+    model, model_config = build_model(config.model, config.model_params, data.data_info)
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    _write_run_files(run_dir, config, data, model_config, model, defaults.selection_metric)
+    run = _Run(
+        config=config,
+        run_dir=run_dir,
+        data=data,
+        model=model,
+        optimizer=optimizer,
+        truncation=truncation,
+        selection_metric=defaults.selection_metric,
+        device=device,
+    )
+    _resume(run)
+    return run
+
+
+# ---------------------------------------------------------------------------------------
+# Training epochs
+
+
+@dataclass(frozen=True)
+class EpochInputs:
+    """What one pass over the training part reads."""
+
+    dialogues: Sequence[Dialogue]
+    order: list[int] | None  # batch the dialogues in this order; None: as listed
+    batch_size: int
+    truncation: Truncation
+    max_steps: int | None  # stop after this many optimiser steps
+    device: torch.device
 
 
 def _train_epoch(
     model: MHCHModel,
     optimizer: torch.optim.Optimizer,
-    dialogues: Sequence[Dialogue],
-    order: list[int] | None,
-    batch_size: int,
-    truncation: Truncation,
-    max_steps: int | None,
-    device: torch.device,
-    progress: Progress,
-    task: Any,
+    inputs: EpochInputs,
+    on_step: Callable[[float], None],
 ) -> dict[str, Any]:
+    """One pass of optimiser steps; ``on_step`` gets the running mean loss after each."""
     model.train()
     steps = 0
     total = 0.0
     parts: dict[str, float] = {}
     labels: dict[str, Any] = {}
-    for batch in iterate_batches(dialogues, batch_size, truncation, order=order):
-        if max_steps is not None and steps >= max_steps:
+    for batch in iterate_batches(inputs.dialogues, inputs.batch_size, inputs.truncation, order=inputs.order):
+        if inputs.max_steps is not None and steps >= inputs.max_steps:
             break
-        batch = batch.to(device)
+        batch = batch.to(inputs.device)
         output = model(batch)
         terms = model.loss(output, batch)
         loss = terms.total
@@ -320,7 +334,7 @@ def _train_epoch(
                 parts[name] = parts.get(name, 0.0) + float(value)
             else:  # a label such as a training phase: keep the last one, do not average it
                 labels[name] = value
-        progress.update(task, advance=1, loss=f"loss {total / steps:.4f}")
+        on_step(total / steps)
     if steps == 0:
         raise ValueError("the training part produced no batch")
     return {
@@ -330,136 +344,119 @@ def _train_epoch(
     }
 
 
+@dataclass(frozen=True)
+class _Bar:
+    """The progress bar's task for the epochs of one run."""
+
+    progress: Progress
+    task: TaskID
+
+    def step(self, mean_loss: float) -> None:
+        self.progress.update(self.task, advance=1, loss=f"loss {mean_loss:.4f}")
+
+    def show(self, val: str) -> None:
+        self.progress.update(self.task, val=val)
+
+
+def _save_epoch(run: _Run, epoch: int, record: dict[str, Any], is_best: bool) -> None:
+    """The checkpoint first: every later write of this epoch can be redone from it."""
+    save_checkpoint(
+        run.run_dir / CHECKPOINT,
+        {
+            "epoch": epoch,
+            "model": run.model.state_dict(),
+            "optimizer": run.optimizer.state_dict(),
+            "rng": rng_state(),
+            **run.selection.to_checkpoint(),
+            # One string instead of thousands of small objects: cheap to (un)pickle.
+            "history_json": json.dumps(run.history),
+            "config": _config_dict(run.config),
+        },
+    )
+    if is_best:
+        assert run.selection.state is not None
+        save_weights(run.run_dir / BEST_WEIGHTS, run.selection.state)
+    append_json_line(run.run_dir / EPOCHS, record)
+
+
+def _run_epoch(run: _Run, train: Sequence[Dialogue], epoch: int, steps: int, bar: _Bar) -> None:
+    """Train, validate, offer the epoch for selection and save it."""
+    config = run.config
+    assert config.epochs is not None and config.batch_size is not None
+    started = time.perf_counter()
+    run.model.on_epoch_start(epoch)
+    bar.progress.reset(bar.task, total=steps, description=f"epoch {epoch}/{config.epochs}")
+    dialogues, order = _epoch_dialogues(
+        train, epoch_order(len(train), config.seed, epoch), config.dami_shuffle_bug
+    )
+    inputs = EpochInputs(
+        dialogues=dialogues,
+        order=order,
+        batch_size=config.batch_size,
+        truncation=run.truncation,
+        max_steps=config.max_steps_per_epoch,
+        device=run.device,
+    )
+    record: dict[str, Any] = {"epoch": epoch}
+    record.update(_train_epoch(run.model, run.optimizer, inputs, bar.step))
+    bar.show("validating")
+    validation = evaluate(run.model, run.data.split.validation, run.truncation, config.threshold)
+    value = selection_value(validation, run.selection_metric)
+    is_best = run.selection.offer(epoch, value, run.model, is_last=epoch == config.epochs)
+    record.update(
+        {
+            "validation": validation,
+            "selection_metric": run.selection_metric,
+            "selection_value": value,
+            "is_best": is_best,
+            "seconds": round(time.perf_counter() - started, 3),
+        }
+    )
+    run.history.append(record)
+    _save_epoch(run, epoch, record, is_best)
+    bar.show(f"val {run.selection_metric} {value:.4f} (best {run.selection.value:.4f})")
+
+
+def _run_epochs(run: _Run, progress: bool) -> None:
+    """The epochs after the last completed one."""
+    config = run.config
+    assert config.epochs is not None and config.batch_size is not None
+    train = list(run.data.split.train)
+    steps = math.ceil(len(train) / config.batch_size)
+    if config.max_steps_per_epoch is not None:
+        steps = min(steps, config.max_steps_per_epoch)
+    with _progress(progress) as progress_bar:
+        bar = _Bar(progress_bar, progress_bar.add_task("training", total=steps, loss="", val=""))
+        for epoch in range(run.completed_epochs + 1, config.epochs + 1):
+            _run_epoch(run, train, epoch, steps, bar)
+
+
+# ---------------------------------------------------------------------------------------
+# Finishing
+
+
+def _finish(run: _Run) -> dict[str, float]:
+    """Test the selected weights and write metrics.json (which marks the run complete)."""
+    selection = run.selection
+    if selection.epoch is None or selection.state is None:
+        raise RunDirError(f"{run.run_dir}: no epoch was selected; delete the directory and rerun")
+    run.model.load_state_dict(selection.state)
+    metrics = evaluate(run.model, run.data.split.test, run.truncation, run.config.threshold)
+    metrics["selected_epoch"] = selection.epoch
+    metrics["validation_best"] = selection.value
+    write_json_atomic(run.run_dir / METRICS, metrics)
+    return metrics
+
+
 def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dict[str, float]:
     """Train (or resume, or return at once if run_dir/metrics.json exists) and return test metrics."""
     run_dir = Path(run_dir)
     config = config.resolved()
-    assert config.epochs is not None and config.batch_size is not None
-    assert config.lr is not None and config.weight_decay is not None
     check_saved_config(run_dir, config)
     if is_complete(run_dir):
         return read_json(run_dir / METRICS, "test metrics")
-
-    defaults = config.training_defaults()
-    truncation = defaults.truncation_limits()
-    selection_metric = defaults.selection_metric
     device = torch.device(config.device)
-
     with _deterministic(device):
-        _seed_everything(config.seed)
-        data = prepare_data(config)
-        model, model_config = build_model(config.model, config.model_params, data.data_info)
-        model.to(device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-
-        run_dir.mkdir(parents=True, exist_ok=True)
-        meta_path = run_dir / META
-        if meta_path.exists():
-            saved_meta = read_json(meta_path, "run metadata")
-            if saved_meta.get("data_fingerprint") != data.fingerprint:
-                raise RunConfigMismatch(
-                    f"{run_dir}: the data changed since this run started (fingerprint "
-                    f"{saved_meta.get('data_fingerprint')} -> {data.fingerprint}); refusing to resume"
-                )
-        else:
-            mode = _model_mode(model_config, model)
-            write_json_atomic(meta_path, _meta(config, data, model_config, mode, selection_metric))
-        if not (run_dir / CONFIG).exists():
-            write_json_atomic(run_dir / CONFIG, _config_dict(config))
-        if data.vocab is not None and not (run_dir / VOCAB).exists():
-            data.vocab.save(run_dir / VOCAB)
-
-        start_epoch = 0
-        selection = _Selection()
-        history: list[dict[str, Any]] = []
-        if (run_dir / CHECKPOINT).exists():
-            state = load_checkpoint(run_dir / CHECKPOINT)
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            set_rng_state(state["rng"])
-            start_epoch = int(state["epoch"])
-            selection = _Selection.from_checkpoint(state)
-            history = json.loads(state["history_json"])
-            # A kill after the checkpoint but before these writes leaves them stale: redo them.
-            write_lines_atomic(run_dir / EPOCHS, history)
-            if selection.state is not None:
-                save_weights_atomic(run_dir / BEST_WEIGHTS, selection.state)
-        else:
-            for stale in (EPOCHS, BEST_WEIGHTS):  # from an attempt that never checkpointed
-                (run_dir / stale).unlink(missing_ok=True)
-
-        train = list(data.split.train)
-        steps_per_epoch = math.ceil(len(train) / config.batch_size)
-        if config.max_steps_per_epoch is not None:
-            steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
-
-        with _progress(progress) as bar:
-            task = bar.add_task("training", total=steps_per_epoch, loss="", val="")
-            for epoch in range(start_epoch + 1, config.epochs + 1):
-                started = time.perf_counter()
-                hook = getattr(model, "on_epoch_start", None)
-                if callable(hook):
-                    hook(epoch)
-                bar.reset(task, total=steps_per_epoch, description=f"epoch {epoch}/{config.epochs}")
-                order = epoch_order(len(train), config.seed, epoch)
-                if config.dami_shuffle_bug:
-                    dialogues, batch_order = dami_misaligned_epoch(train, order), None
-                else:
-                    dialogues, batch_order = train, order
-                record: dict[str, Any] = {"epoch": epoch}
-                record.update(
-                    _train_epoch(
-                        model,
-                        optimizer,
-                        dialogues,
-                        batch_order,
-                        config.batch_size,
-                        truncation,
-                        config.max_steps_per_epoch,
-                        device,
-                        bar,
-                        task,
-                    )
-                )
-                bar.update(task, val="validating")
-                validation = evaluate(model, data.split.validation, truncation, config.threshold)
-                value = selection_value(validation, selection_metric)
-                is_best = selection.offer(epoch, value, model, is_last=epoch == config.epochs)
-                record.update(
-                    {
-                        "validation": validation,
-                        "selection_metric": selection_metric,
-                        "selection_value": value,
-                        "is_best": is_best,
-                        "seconds": round(time.perf_counter() - started, 3),
-                    }
-                )
-                history.append(record)
-                # The checkpoint first: every later write of this epoch can be redone from it.
-                save_checkpoint(
-                    run_dir / CHECKPOINT,
-                    {
-                        "epoch": epoch,
-                        "model": model.state_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "rng": rng_state(),
-                        **selection.to_checkpoint(),
-                        # One string instead of thousands of small objects: cheap to (un)pickle.
-                        "history_json": json.dumps(history),
-                        "config": _config_dict(config),
-                    },
-                )
-                if is_best:
-                    assert selection.state is not None
-                    save_weights_atomic(run_dir / BEST_WEIGHTS, selection.state)
-                append_json_line(run_dir / EPOCHS, record)
-                bar.update(task, val=f"val {selection_metric} {value:.4f} (best {selection.value:.4f})")
-
-        if selection.epoch is None or selection.state is None:
-            raise RunDirError(f"{run_dir}: no epoch was selected; delete the directory and rerun")
-        model.load_state_dict(selection.state)
-        metrics = evaluate(model, data.split.test, truncation, config.threshold)
-        metrics["selected_epoch"] = selection.epoch
-        metrics["validation_best"] = selection.value
-        write_json_atomic(run_dir / METRICS, metrics)
-    return metrics
+        run = _open_run(config, run_dir, device)
+        _run_epochs(run, progress)
+        return _finish(run)
