@@ -1,8 +1,8 @@
 """Fetch a dataset's original files from their GitHub repositories, and verify files.
 
-Each file is streamed to ``<name>.part``, checked against its sha256 (or, where none is
-known, its git blob id) and only then renamed into place, so a failed or corrupted
-download never leaves a file that looks real.
+Each file is streamed to a temp file beside its target (:func:`mhch.atomic.atomic_path`),
+checked against its sha256 (or, where none is known, its git blob id) and only then renamed
+into place, so a failed or corrupted download never leaves a file that looks real.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from mhch.atomic import atomic_path
 from mhch.data.registry import DataFile, get_spec, resolve_data_dir
 
 DEFAULT_BASE_URL = "https://raw.githubusercontent.com"
@@ -85,21 +86,16 @@ def download_file(file: DataFile, data_dir: Path, base_url: str) -> FileResult:
     if not file.served:
         return FileResult(file.path, FAILED, "no public repository serves this file any more")
     url = file_url(file, base_url)
-    part = target.with_name(target.name + ".part")
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        _fetch(url, part)
-        problem = checksum_problem(file, part)
-        if problem is not None:
-            raise ValueError(f"corrupted download ({problem})")
-        os.replace(part, target)
+        # A failed fetch or checksum removes the temp file; only a verified one is renamed.
+        with atomic_path(target) as part:
+            _fetch(url, part)
+            problem = checksum_problem(file, part)
+            if problem is not None:
+                raise ValueError(f"corrupted download ({problem})")
     except (OSError, ValueError) as err:  # urllib.error.URLError is an OSError
-        part.unlink(missing_ok=True)
         reason = f"HTTP {err.code}" if isinstance(err, urllib.error.HTTPError) else str(err)
         return FileResult(file.path, FAILED, f"{url}: {reason}")
-    except BaseException:
-        part.unlink(missing_ok=True)
-        raise
     return FileResult(file.path, DOWNLOADED, url)
 
 

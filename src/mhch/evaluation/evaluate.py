@@ -7,9 +7,6 @@ scored on its first ``max_utterances`` utterances, as both original evaluators d
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mhch.atomic import write_lines_atomic
 from mhch.data.batching import NO_TRUNCATION, Truncation, iterate_batches
 from mhch.data.schema import Dialogue, Role
 from mhch.evaluation.metrics import handoff_metrics, satisfaction_metrics, sentiment_metrics
@@ -153,16 +151,6 @@ def prediction_rows(preds: Sequence[DialoguePrediction], threshold: float = 0.5)
 
 def write_predictions(preds: Sequence[DialoguePrediction], path: Path, threshold: float = 0.5) -> int:
     """Write one JSON line per utterance (atomically); returns the number of rows."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     rows = prediction_rows(preds, threshold)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            for row in rows:
-                handle.write(json.dumps(row, ensure_ascii=False) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_lines_atomic(path, rows)
     return len(rows)

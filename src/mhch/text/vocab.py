@@ -9,13 +9,12 @@ number of ids, the two special ones included.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from mhch.atomic import write_text_atomic
 from mhch.text.features import TermFrequencyTable
 
 PAD_ID = 0
@@ -113,16 +112,8 @@ class Vocabulary:
             raise ValueError(f"{where}: {err}") from None
 
     def save(self, path: Path | str) -> None:
-        """Write atomically: a temp file in the same directory, then ``os.replace``."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(self.to_dict(), f, ensure_ascii=False)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write atomically (compact JSON, as vocab.json files have always been written)."""
+        write_text_atomic(path, json.dumps(self.to_dict(), ensure_ascii=False))
 
     @classmethod
     def load(cls, path: Path | str) -> Vocabulary:

@@ -9,7 +9,6 @@ dialogues equal (``==``) to the ones written.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable, Iterator
 from enum import Enum
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from mhch.atomic import atomic_path
 from mhch.data.readers import DatasetError
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 
@@ -119,20 +119,14 @@ def _plain(value: Any) -> Any:
 
 
 def write_jsonl(dialogues: Iterable[Dialogue], path: Path) -> int:
-    """Stream dialogues to ``path`` atomically (``.part`` then rename); returns the count."""
-    path = Path(path)
-    part = path.with_suffix(".part")
+    """Stream dialogues to ``path`` atomically (a temp file beside it, then rename); returns
+    the count. Nothing is left behind if ``dialogues`` raises part-way."""
     count = 0
-    try:
-        with part.open("w", encoding="utf-8") as f:
-            for d in dialogues:
-                f.write(json.dumps(dialogue_to_record(d), ensure_ascii=False, default=_plain))
-                f.write("\n")
-                count += 1
-        os.replace(part, path)
-    except BaseException:
-        part.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as f:
+        for d in dialogues:
+            f.write(json.dumps(dialogue_to_record(d), ensure_ascii=False, default=_plain))
+            f.write("\n")
+            count += 1
     return count
 
 
