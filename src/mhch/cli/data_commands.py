@@ -12,7 +12,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.main import data_app
 from mhch.data.download import (
     ABSENT,
     DOWNLOADED,
@@ -26,6 +25,8 @@ from mhch.data.download import (
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.registry import DATASETS, load_dataset, present_files, resolve_data_dir
 from mhch.data.stats import dataset_stats, stats_table
+
+data_commands = typer.Typer()  # merged into `mhch data` by mhch.cli.main
 
 console = Console()
 errors = Console(stderr=True)
@@ -53,7 +54,7 @@ def _run(action: Callable[[], _T]) -> _T:
         return action()
 
 
-@data_app.command("list")
+@data_commands.command("list")
 def list_datasets(data_dir: DataDirOption = None) -> None:
     """Registered datasets, their format, and which of their files are present."""
     directory = resolve_data_dir(data_dir)
@@ -74,7 +75,7 @@ def list_datasets(data_dir: DataDirOption = None) -> None:
     console.print(table)
 
 
-@data_app.command("download")
+@data_commands.command("download")
 def download(
     name: Annotated[str, typer.Argument(help="Dataset name (see `mhch data list`).")],
     data_dir: DataDirOption = None,
@@ -97,7 +98,7 @@ def download(
         raise typer.Exit(ERROR_EXIT)
 
 
-@data_app.command("verify")
+@data_commands.command("verify")
 def verify(name: Annotated[str, typer.Argument()], data_dir: DataDirOption = None) -> None:
     """Check the sha256 (or git blob id) of every present file of a dataset."""
     results = _run(lambda: verify_dataset(name, data_dir))
@@ -113,7 +114,7 @@ def verify(name: Annotated[str, typer.Argument()], data_dir: DataDirOption = Non
         raise typer.Exit(ERROR_EXIT)
 
 
-@data_app.command("stats")
+@data_commands.command("stats")
 def stats(
     name: Annotated[str, typer.Argument(help="Dataset name or .json/.jsonl path.")],
     data_dir: DataDirOption = None,
@@ -127,7 +128,7 @@ def stats(
         console.print(stats_table(result))
 
 
-@data_app.command("export")
+@data_commands.command("export")
 def export(
     name: Annotated[str, typer.Argument(help="Dataset name or .json/.jsonl path.")],
     out: Annotated[Path, typer.Option("--out", help="Output .jsonl file.")],

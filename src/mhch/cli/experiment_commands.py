@@ -11,7 +11,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from mhch.cli.main import app
+commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
+
 
 EXIT_RUNS_FAILED = 1
 EXIT_LIBRARY_ERROR = 2
@@ -49,7 +50,7 @@ def _duration(seconds: float) -> str:
     return format_duration(seconds)
 
 
-@app.command()
+@commands.command()
 def reproduce(
     profile: str = typer.Option("quick", "--profile", help="Shipped grid: quick (minutes) or paper (days)."),
     grid: Path | None = typer.Option(None, "--grid", help="Your own grid TOML file (overrides --profile)."),
@@ -203,7 +204,7 @@ def _dry_run(plan, jobs: int, out_dir: Path, calibrate: bool) -> None:
         _out.print(f"note: {escape(note)}", highlight=False)
 
 
-@app.command()
+@commands.command()
 def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output directory.")) -> None:
     """Rebuild report.md and the figures from the run directories under OUT/runs/ (no training)."""
     from mhch.experiments.report import build_report

@@ -1,11 +1,17 @@
-"""Entry point of the ``mhch`` command. Each command group lives in its own module and
-registers itself on the sub-app it is given, so groups never edit each other's files."""
+"""Entry point of the ``mhch`` command.
+
+Each command group lives in its own module and declares its commands on its own
+module-level ``commands`` (top-level commands) or ``data_commands`` (``mhch data ...``)
+Typer; this module imports those modules explicitly and merges their commands into ``app``
+and the ``data`` sub-app. Command modules never import this module, so there is no import
+cycle, and ``python -m mhch.cli.main`` builds the same ``app`` as the ``mhch`` script.
+"""
 
 from __future__ import annotations
 
-import importlib
-
 import typer
+
+from mhch.cli import data_commands, experiment_commands, serve_commands, synth_command, train_commands
 
 app = typer.Typer(
     name="mhch",
@@ -16,17 +22,11 @@ app = typer.Typer(
 data_app = typer.Typer(help="Datasets: list, download, stats, export, synthesise.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
-# Modules that add commands to `app` / `data_app` when imported.
-COMMAND_MODULES = (
-    "mhch.cli.data_commands",
-    "mhch.cli.synth_command",
-    "mhch.cli.train_commands",
-    "mhch.cli.experiment_commands",
-    "mhch.cli.serve_commands",
-)
-
-for _module in COMMAND_MODULES:
-    importlib.import_module(_module)
+# Registration order is the order `mhch --help` lists the commands in.
+for _module in (train_commands, experiment_commands, serve_commands):
+    app.registered_commands.extend(_module.commands.registered_commands)
+for _module in (data_commands, synth_command):
+    data_app.registered_commands.extend(_module.data_commands.registered_commands)
 
 
 @app.callback()

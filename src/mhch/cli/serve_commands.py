@@ -9,7 +9,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from mhch.cli.main import app
+commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
+
 
 EXIT_LIBRARY_ERROR = 2
 LIBRARY_ERRORS = (ValueError, KeyError, OSError, NotImplementedError)
@@ -30,7 +31,7 @@ def _check_threshold(threshold: float | None) -> None:
         raise ValueError(f"--threshold must be in [0, 1], got {threshold}")
 
 
-@app.command("serve")
+@commands.command("serve")
 def serve(
     run: Path = typer.Argument(..., help="Run directory of a causal model (written by `mhch train`)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
@@ -71,7 +72,7 @@ def serve(
     uvicorn.run(create_app(predictor, limits), host=host, port=port, log_level="info")
 
 
-@app.command("predict")
+@commands.command("predict")
 def predict(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     input_file: Path = typer.Argument(..., help="Dialogues: raw RSSN-schema JSON/JSONL or mhch JSONL."),
@@ -96,7 +97,7 @@ def predict(
     _out.print(f"wrote {rows} utterance rows to {target}{note}", highlight=False)
 
 
-@app.command("threshold")
+@commands.command("threshold")
 def threshold_command(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     target: str = typer.Option(

@@ -10,10 +10,11 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from mhch.cli.main import data_app
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.schema import Dialogue
 from mhch.data.synth import iter_dialogues
+
+data_commands = typer.Typer()  # merged into `mhch data` by mhch.cli.main
 
 console = Console()
 errors = Console(stderr=True)
@@ -26,7 +27,7 @@ def _counted(dialogues: Iterable[Dialogue], progress: Progress, task: int) -> It
         progress.advance(task)
 
 
-@data_app.command("synth")
+@data_commands.command("synth")
 def synth(
     out: Annotated[Path, typer.Option("--out", help="Output JSONL file (written atomically).")],
     n: Annotated[int, typer.Option("--n", min=0, help="Number of dialogues.")] = 1000,

@@ -13,7 +13,8 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.main import app
+commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
+
 
 COUNT_KEYS = {"n_dialogues", "n_utterances", "selected_epoch"}
 # Shown first, in the papers' order; every other metric follows alphabetically.
@@ -101,7 +102,7 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
-@app.command()
+@commands.command()
 def train(
     model: str = typer.Option(
         ..., "--model", help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...)."
@@ -169,7 +170,7 @@ def train(
     _out.print(metrics_table(metrics, f"test metrics — {run_dir}"))
 
 
-@app.command("evaluate")
+@commands.command("evaluate")
 def evaluate_command(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     data: str | None = typer.Option(None, "--data", help="Evaluate on this dataset instead of the run's."),
