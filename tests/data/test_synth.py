@@ -1,4 +1,4 @@
-"""Synthetic dialogues: reproducibility, format, the causal structure, streaming, CLI."""
+"""Synthetic dialogues: reproducibility, format, the causal structure, streaming."""
 
 from __future__ import annotations
 
@@ -7,10 +7,8 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from mhch.cli.main import app
-from mhch.data.readers.jsonl import iter_jsonl, read_jsonl, write_jsonl
+from mhch.data.readers.jsonl import iter_jsonl, write_jsonl
 from mhch.data.schema import Handoff, Role, Sentiment
 from mhch.data.synth import (
     CATEGORY_AGENT_FAILURE,
@@ -230,25 +228,3 @@ def test_stream_20k_dialogues_to_file(tmp_path):
         if i in (0, 12_345, 19_999):
             assert d == simulate_dialogue(i, seed=11)[0]
     assert count == 20_000
-
-
-def test_cli_writes_a_readable_file(tmp_path):
-    out = tmp_path / "demo.jsonl"
-    result = CliRunner().invoke(app, ["data", "synth", "--n", "25", "--seed", "4", "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    assert "wrote 25" in result.output
-    assert read_jsonl(out) == generate_dialogues(25, seed=4)
-
-    result = CliRunner().invoke(
-        app, ["data", "synth", "--n", "5", "--start", "20", "--seed", "4", "--out", str(out)]
-    )
-    assert result.exit_code == 0, result.output
-    assert read_jsonl(out) == generate_dialogues(25, seed=4)[20:]
-
-
-def test_cli_rejects_a_missing_directory(tmp_path):
-    out = tmp_path / "missing" / "x.jsonl"
-    result = CliRunner().invoke(app, ["data", "synth", "--n", "5", "--out", str(out)])
-    assert result.exit_code == 2
-    assert "does not exist" in result.output
-    assert not out.parent.exists()

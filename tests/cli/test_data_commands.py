@@ -1,9 +1,13 @@
+"""`mhch data list|download|verify|stats|export`: output, exit codes, one-line errors."""
+
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
+from download_mirror import mirror_clothing
 from typer.testing import CliRunner
 
 from mhch.cli.main import app
@@ -70,3 +74,22 @@ def test_library_errors_are_one_line_with_exit_2(tmp_path: Path) -> None:
     bad.write_text('{"session": [{"content": "x", "role": "robot"}]}\n', encoding="utf-8")
     result = runner.invoke(app, ["data", "stats", str(bad)])
     assert result.exit_code == 2 and "role must be one of b, b2c, c, c2b" in result.output
+
+
+def test_verify_reports_a_mismatch_with_exit_2(tmp_path: Path, data_dir: Path) -> None:
+    (tmp_path / "makeup2").mkdir()
+    shutil.copyfile(data_dir / "makeup2" / "eval.pkl", tmp_path / "makeup2" / "eval.pkl")
+    with (tmp_path / "makeup2" / "eval.pkl").open("ab") as f:
+        f.write(b"\0")
+    result = CliRunner().invoke(app, ["data", "verify", "makeup2", "--data-dir", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "makeup2/eval.pkl: mismatch" in result.output
+
+
+def test_cli_download_reports_failures_with_exit_2(tmp_path: Path, data_dir: Path, serve) -> None:
+    base = serve(mirror_clothing(tmp_path / "mirror", data_dir))
+    args = ["data", "download", "clothing", "--data-dir", str(tmp_path / "d"), "--base-url", base]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    assert "clothing/eval.pkl: downloaded" in result.output
+    assert "clothing/train.pkl: FAILED" in result.output and "Traceback" not in result.output

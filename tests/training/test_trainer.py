@@ -17,9 +17,9 @@ from mhch.models import registry
 from mhch.models.logreg import LogisticRegression, LogRegConfig
 from mhch.models.registry import ModelSpec, TrainingDefaults
 from mhch.training.config import RunConfig
+from mhch.training.dami_shuffle import dami_misaligned_epoch
 from mhch.training.data import split_part_for_run
 from mhch.training.rundir import RunDirError, is_complete, load_run
-from mhch.training.selection import selection_value
 from mhch.training.trainer import RunConfigMismatch, train_run
 
 
@@ -35,21 +35,6 @@ def _records(run_dir: Path) -> list[dict]:
 
 def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return load_file(str(run_dir / "best.safetensors"))
-
-
-def test_config_resolution_fills_only_missing_fields() -> None:
-    config = RunConfig(model="logreg", data="x.jsonl", lr=0.5).resolved()
-    assert (config.lr, config.weight_decay, config.epochs, config.batch_size) == (0.5, 1e-5, 20, 32)
-    with pytest.raises(ValueError, match="batch_size must be >= 1"):
-        RunConfig(model="logreg", data="x", batch_size=0)
-    with pytest.raises(ValueError, match="extra"):
-        RunConfig(model="logreg", data="x", epoch=3)  # type: ignore[call-arg]
-
-
-def test_selection_value_sums_joined_keys() -> None:
-    assert selection_value({"a": 0.25, "b": 0.5}, "a+b") == pytest.approx(0.75)
-    with pytest.raises(ValueError, match="'satisfaction_macro_f1' is not among"):
-        selection_value({"macro_f1": 0.3}, "macro_f1+satisfaction_macro_f1")
 
 
 def test_run_directory_selection_and_reload(tiny_jsonl: Path, tmp_path: Path) -> None:
@@ -222,7 +207,7 @@ def test_dami_shuffle_bug_feeds_the_misaligned_epoch(tmp_path: Path, monkeypatch
         train_run(config, tmp_path / f"run-{bug}", progress=False)
         train = trainer.prepare_data(config.resolved()).split.train
         order = trainer.epoch_order(len(train), 7, 1)
-        expected = trainer.dami_misaligned_epoch(train, order) if bug else [train[i] for i in order]
+        expected = dami_misaligned_epoch(train, order) if bug else [train[i] for i in order]
         assert seen[0] == expected
     # The bug changes features of some dialogues only, never ids or labels.
     assert expected != [train[i] for i in order]

@@ -1,4 +1,5 @@
-"""dami.md §3 "Data order" / D13: the original's per-epoch shuffle mis-pairs TF/sentiment rows."""
+"""docs/design/dami.md §3 "Data order" / D13: the original's per-epoch shuffle mis-pairs the
+TF/sentiment rows."""
 
 from __future__ import annotations
 
