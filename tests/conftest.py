@@ -1,4 +1,4 @@
-"""Shared fixtures. Real-data tests read MHCH_DATA_DIR (CI sets it to ../shared/data).
+"""Shared fixtures. Real-data tests read MHCH_DATA_DIR (CI points it at the shared datasets).
 
 Fixtures used by more than one test folder live here (the CLI tests in tests/cli/ use the
 datasets, the tiny training file and the download mirror too).

@@ -48,7 +48,7 @@ def test_about_half_of_the_rows_are_mispaired_at_original_size() -> None:
     order = epoch_order(2800, 7, 1)
     sources = dami_feature_sources(order)
     wrong = sum(s != p for s, p in zip(sources, order, strict=True)) / len(order)
-    assert 0.4 < wrong < 0.6  # dami.md: "about 50%"
+    assert 0.4 < wrong < 0.6  # docs/design/dami.md: "about 50%"
 
 
 def test_misaligned_epoch_takes_tf_and_sentiment_from_the_source_rows() -> None:

@@ -129,7 +129,7 @@ def train(
     dami_shuffle_bug: bool = typer.Option(
         False,
         "--dami-shuffle-bug",
-        help="Reproduce the original DAMI TF/sentiment mis-pairing (dami.md D13).",
+        help="Reproduce the original DAMI TF/sentiment mis-pairing (docs/design/dami.md D13).",
     ),
     device: str = typer.Option("cpu", "--device", help="torch device."),
     out: Path | None = typer.Option(

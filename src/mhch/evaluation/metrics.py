@@ -1,6 +1,7 @@
 """The MHCH field's metrics as plain functions on arrays (numpy + scipy only).
 
-Definitions follow the original code (design docs: dami.md §4, rssn.md §5, cem.md §7):
+Definitions follow the original code (docs/design/dami.md §4, docs/design/rssn.md §5,
+docs/design/cem.md §7):
 
 * handoff scores are pooled over every scored utterance of every dialogue, both roles;
 * ``f1``/``precision``/``recall`` are those of the transferable class (1), 0 when undefined
@@ -227,7 +228,7 @@ def gt_t(
     t: int,
     lam: float = 0.0,
 ) -> float:
-    """GT-T (dami.md §4): per dialogue, 1 if neither gold nor prediction has a transfer, 0 if
+    """GT-T (docs/design/dami.md §4): per dialogue, 1 if neither gold nor prediction has a transfer, 0 if
     exactly one has, otherwise the mean over predicted positions p of
     max over gold positions q of exp(-(p-q)^2 / (2 (t+1e-7)^2 (1 - lam*sign(p-q))));
     then the unweighted mean over dialogues. lam > 0 penalises late predictions more."""

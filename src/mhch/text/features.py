@@ -1,11 +1,11 @@
 """DAMI's per-token features for raw text: scaled term frequency and POS tag ids.
 
-Term frequency (dami.md §1.2): a token's raw TF is its count in the corpus; the original fit
-a min-max scaler on each of the 50 token *slots* over [utterances, 50] arrays that include
-padding zeros, so the minimum is 0 and the scaled value is count / (largest count seen in
-that slot). Here the counts and the per-slot maxima come from the training split only and
-are frozen with the vocabulary, so validation, test and live utterances are scaled exactly
-like training ones (the original refit per split, which a live service cannot do).
+Term frequency (docs/design/dami.md §1.2): a token's raw TF is its count in the corpus; the
+original fit a min-max scaler on each of the 50 token *slots* over [utterances, 50] arrays
+that include padding zeros, so the minimum is 0 and the scaled value is count / (largest
+count seen in that slot). Here the counts and the per-slot maxima come from the training
+split only and are frozen with the vocabulary, so validation, test and live utterances are
+scaled exactly like training ones (the original refit per split, which a live service cannot do).
 Unseen tokens count 1, as in the original. Values are clipped to 1 (a token can be more
 frequent than anything the training split put in that slot). Positions past the last slot
 use the last slot's scale; slots no training utterance reached use the largest slot scale.
@@ -22,7 +22,7 @@ from typing import Any
 
 TF_SLOTS = 50  # DAMI's token slots per utterance
 
-# pos2id of clothing/vocab.pkl, in id order (README §3.3): pad 0, x 1, eng 2, ...
+# pos2id of clothing/vocab.pkl, in id order (data README §3.3): pad 0, x 1, eng 2, ...
 POS_TAGS: tuple[str, ...] = (
     "pad", "x", "eng", "n", "p", "uj", "y", "v", "r", "c", "d", "ul", "mq", "m", "zg", "a",
     "nr", "t", "uz", "f", "e", "ns", "l", "an", "q", "s", "i", "vn", "j", "df", "u", "nrfg",

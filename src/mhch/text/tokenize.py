@@ -95,9 +95,10 @@ def tokenize_with_pos(
     """Tokens exactly as :func:`tokenize` gives them, plus one jieba POS tag per token.
 
     The originals ran ``jieba.cut`` and ``jieba.posseg.cut`` separately, so the two sequences
-    disagreed in length for ~15% of utterances (dami.md §1.2). Here each ``jieba.lcut`` token
-    takes the posseg tag of the posseg word covering its first character, so tags are always
-    aligned with tokens. English tokens get jieba's tags for such tokens (eng / m / x).
+    disagreed in length for ~15% of utterances (docs/design/dami.md §1.2). Here each
+    ``jieba.lcut`` token takes the posseg tag of the posseg word covering its first
+    character, so tags are always aligned with tokens. English tokens get jieba's tags for
+    such tokens (eng / m / x).
     """
     if resolve_language(text, language) == "en":
         tokens = tokenize_english(text, lowercase)

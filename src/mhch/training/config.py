@@ -29,7 +29,9 @@ class RunConfig(BaseModel):
     weight_decay: float | None = None
     max_steps_per_epoch: int | None = None  # tiny runs (tests, quick profile)
     threshold: float = 0.5
-    dami_shuffle_bug: bool = False  # dami.md D13: reproduce the original's TF/sentiment mis-pairing
+    dami_shuffle_bug: bool = (
+        False  # docs/design/dami.md D13: reproduce the original's TF/sentiment mis-pairing
+    )
     text: dict[str, Any] = Field(default_factory=dict)  # raw-text options (tokeniser, vocab limits, ...)
     device: str = "cpu"
 

@@ -1,5 +1,5 @@
 """Reproduction of the original DAMI trainer's shuffle bug (docs/design/dami.md §3 "Data
-order", D13), used only when a run sets ``dami_shuffle_bug``.
+order" and docs/design/dami.md D13), used only when a run sets ``dami_shuffle_bug``.
 
 The original shuffles its per-dialogue arrays with an aliased in-place slice assignment, so
 the term-frequency and sentiment-score rows of about half of the dialogues end up paired

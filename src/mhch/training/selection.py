@@ -38,7 +38,7 @@ class Selection:
         self.state: dict[str, torch.Tensor] | None = None
 
     def offer(self, epoch: int, value: float, model: torch.nn.Module, is_last: bool) -> bool:
-        """Strictly better than the best so far; or the D11 fallback: the last epoch when
+        """Strictly better than the best so far; or the docs/design/dami.md D11 fallback: the last epoch when
         nothing ever beat the start value."""
         if value > self.value or (self.epoch is None and is_last):
             self.value, self.epoch = value, epoch

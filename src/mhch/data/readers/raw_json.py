@@ -16,7 +16,7 @@ from mhch.data.readers import DatasetError, map_code
 from mhch.data.readers.jsonl import FORMAT_KEY, record_to_dialogue
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 
-# rssn.md D1: the code tests == "b", the README shows "b2c"/"c2b"; accept both spellings.
+# docs/design/rssn.md D1: the code tests == "b", the README shows "b2c"/"c2b"; accept both spellings.
 RAW_ROLES = {"b": Role.AGENT, "b2c": Role.AGENT, "c": Role.CUSTOMER, "c2b": Role.CUSTOMER}
 RAW_SENTIMENT = {
     1: Sentiment.NEGATIVE,
