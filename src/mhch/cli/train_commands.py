@@ -13,7 +13,8 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.main import app
+commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
+
 
 COUNT_KEYS = {"n_dialogues", "n_utterances", "selected_epoch"}
 # Shown first, in the papers' order; every other metric follows alphabetically.
@@ -101,7 +102,7 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
-@app.command()
+@commands.command()
 def train(
     model: str = typer.Option(
         ..., "--model", help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...)."
@@ -128,7 +129,7 @@ def train(
     dami_shuffle_bug: bool = typer.Option(
         False,
         "--dami-shuffle-bug",
-        help="Reproduce the original DAMI TF/sentiment mis-pairing (dami.md D13).",
+        help="Reproduce the original DAMI TF/sentiment mis-pairing (docs/design/dami.md D13).",
     ),
     device: str = typer.Option("cpu", "--device", help="torch device."),
     out: Path | None = typer.Option(
@@ -169,7 +170,7 @@ def train(
     _out.print(metrics_table(metrics, f"test metrics — {run_dir}"))
 
 
-@app.command("evaluate")
+@commands.command("evaluate")
 def evaluate_command(
     run: Path = typer.Argument(..., help="Run directory written by `mhch train`."),
     data: str | None = typer.Option(None, "--data", help="Evaluate on this dataset instead of the run's."),

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import PAPER_ETA_C
 from mhch.experiments.stats import Summary, summarize
-from mhch.catalog import get_spec
 from mhch.training.identity import setting_id
 from mhch.training.rundir import CONFIG, META, METRICS
 

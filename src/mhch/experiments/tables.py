@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Sequence
 
+from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import (
     ACCURACY_METRICS,
     METRIC_LABELS,
@@ -22,7 +23,6 @@ from mhch.experiments.paper_numbers import (
 )
 from mhch.experiments.records import TRAINING_FIELDS, Group, RunRecord
 from mhch.experiments.stats import Summary, TTest, all_ttests, format_pvalue
-from mhch.catalog import get_spec
 
 
 def fmt(summary: Summary | None) -> str:

@@ -1,4 +1,5 @@
-"""dami.md §3 "Data order" / D13: the original's per-epoch shuffle mis-pairs TF/sentiment rows."""
+"""docs/design/dami.md §3 "Data order" / D13: the original's per-epoch shuffle mis-pairs the
+TF/sentiment rows."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import pytest
 from training_helpers import make_dialogues
 
 from mhch.data.batching import collate
-from mhch.training.trainer import dami_feature_sources, dami_misaligned_epoch, epoch_order
+from mhch.training.dami_shuffle import dami_feature_sources, dami_misaligned_epoch
+from mhch.training.trainer import epoch_order
 
 
 def original_loader_rows(n: int, seed: int, epoch: int) -> tuple[list[int], np.ndarray]:
@@ -46,7 +48,7 @@ def test_about_half_of_the_rows_are_mispaired_at_original_size() -> None:
     order = epoch_order(2800, 7, 1)
     sources = dami_feature_sources(order)
     wrong = sum(s != p for s, p in zip(sources, order, strict=True)) / len(order)
-    assert 0.4 < wrong < 0.6  # dami.md: "about 50%"
+    assert 0.4 < wrong < 0.6  # docs/design/dami.md: "about 50%"
 
 
 def test_misaligned_epoch_takes_tf_and_sentiment_from_the_source_rows() -> None:
