@@ -41,7 +41,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise
 
 
-def write_atomic(path: Path | str, write: Callable[[IO[bytes]], None]) -> None:
+def write_atomic(path: Path | str, write: Callable[[IO[bytes]], object]) -> None:
     """Call ``write(handle)`` on a binary temp file, then fsync and rename it over ``path``."""
     with atomic_path(path) as tmp, open(tmp, "wb") as handle:
         write(handle)

@@ -23,7 +23,15 @@ from mhch.cem.cost import cost_loss, cost_pretrain_loss
 from mhch.cem.handoff_loss import handoff_loss
 from mhch.cem.user_state import MissingUserNetworkError, RunningUserState, compute_user_state
 from mhch.data.batching import Batch, Truncation
-from mhch.models.base import LossTerms, MHCHModel, ModelOutput, customer_sentiment_nll, satisfaction_nll
+from mhch.models.base import (
+    LossTerms,
+    MHCHModel,
+    ModelOutput,
+    StreamingModel,
+    customer_sentiment_nll,
+    is_streaming,
+    satisfaction_nll,
+)
 
 
 @dataclass(frozen=True)
@@ -175,16 +183,16 @@ class CEM(MHCHModel):
     def init_stream(self) -> CEMStreamState:
         if not self.is_causal:
             raise NotImplementedError(self._not_causal_reason())
-        running = (
-            RunningUserState(slots=self.slots, roles=self.settings.us_roles)
-            if self.settings.uses_user_state
-            else None
-        )
-        return CEMStreamState(backbone=self.backbone.init_stream(), user_state=running)
+        running = None
+        if self.settings.uses_user_state:
+            # A causal user state is us_length="slots", which always resolves a slot count.
+            assert self.slots is not None
+            running = RunningUserState(slots=self.slots, roles=self.settings.us_roles)
+        return CEMStreamState(backbone=self._streaming_backbone().init_stream(), user_state=running)
 
     def stream_step(self, state: CEMStreamState, utterance: Batch) -> tuple[ModelOutput, CEMStreamState]:
         """One new utterance (B = 1, T = 1); outputs equal the offline forward at its position."""
-        output, backbone_state = self.backbone.stream_step(state.backbone, utterance)
+        output, backbone_state = self._streaming_backbone().stream_step(state.backbone, utterance)
         extras = dict(output.extras)
         extras["raw_handoff_probs"] = output.handoff_probs
         probs = output.handoff_probs
@@ -212,6 +220,12 @@ class CEM(MHCHModel):
             extras=extras,
         )
         return adjusted, CEMStreamState(backbone=backbone_state, user_state=running)
+
+    def _streaming_backbone(self) -> StreamingModel:
+        # Every causal backbone streams; this only narrows the type (and names the culprit otherwise).
+        if not is_streaming(self.backbone):
+            raise NotImplementedError(f"the backbone {type(self.backbone).__name__} cannot stream")
+        return self.backbone
 
     def _not_causal_reason(self) -> str:
         if not getattr(self.backbone, "is_causal", False):

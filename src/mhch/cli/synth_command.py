@@ -8,7 +8,14 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
 
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.schema import Dialogue
@@ -21,7 +28,7 @@ errors = Console(stderr=True)
 ERROR_EXIT = 2
 
 
-def _counted(dialogues: Iterable[Dialogue], progress: Progress, task: int) -> Iterator[Dialogue]:
+def _counted(dialogues: Iterable[Dialogue], progress: Progress, task: TaskID) -> Iterator[Dialogue]:
     for dialogue in dialogues:
         yield dialogue
         progress.advance(task)

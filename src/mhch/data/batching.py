@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import torch
@@ -73,11 +74,15 @@ class Batch:
         return int(self.mask.shape[1])
 
     def to(self, device: torch.device | str) -> Batch:
-        moved = {}
+        moved: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
             moved[f.name] = value.to(device) if isinstance(value, torch.Tensor) else value
         return Batch(**moved)
+
+
+def _optional_tensor(a: np.ndarray | None) -> torch.Tensor | None:
+    return None if a is None else torch.from_numpy(a)
 
 
 def _token_row(ids: Sequence[int] | None, limit: int | None) -> list[int]:
@@ -141,9 +146,6 @@ def collate(dialogues: Sequence[Dialogue], truncation: Truncation = NO_TRUNCATIO
                 score[b, t] = float(u.features[FEATURE_SENTIMENT_SCORE])
             flat += 1
 
-    def t(a: np.ndarray | None) -> torch.Tensor | None:
-        return None if a is None else torch.from_numpy(a)
-
     return Batch(
         token_ids=torch.from_numpy(token_ids),
         token_lengths=torch.from_numpy(token_lengths),
@@ -154,9 +156,9 @@ def collate(dialogues: Sequence[Dialogue], truncation: Truncation = NO_TRUNCATIO
         sentiment=torch.from_numpy(sentiment),
         satisfaction=torch.from_numpy(satisfaction),
         dialogue_ids=[d.id for d in dialogues],
-        term_frequency=t(tf),
-        pos_ids=t(pos),
-        sentiment_score=t(score),
+        term_frequency=_optional_tensor(tf),
+        pos_ids=_optional_tensor(pos),
+        sentiment_score=_optional_tensor(score),
     )
 
 

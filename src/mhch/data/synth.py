@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -360,6 +361,7 @@ def iter_dialogues(n: int, seed: int = 0, *, start: int = 0, **params: object) -
         yield simulate_dialogue(index, seed, p)[0]
 
 
-def generate_dialogues(n: int, seed: int = 0, **params: object) -> list[Dialogue]:
-    """``n`` synthetic dialogues ``synth_0 .. synth_{n-1}`` as a list."""
+def generate_dialogues(n: int, seed: int = 0, **params: Any) -> list[Dialogue]:
+    """``n`` synthetic dialogues ``synth_0 .. synth_{n-1}`` as a list. ``params`` go on to
+    ``iter_dialogues`` (``start`` or SynthParams fields, which pydantic validates)."""
     return list(iter_dialogues(n, seed, **params))

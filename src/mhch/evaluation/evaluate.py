@@ -101,11 +101,13 @@ def metrics_from_predictions(preds: Sequence[DialoguePrediction], threshold: flo
         [p.transfer_probs for p in labelled],
         threshold,
     )
-    sat = [p for p in preds if p.satisfaction is not None and p.satisfaction_probs is not None]
+    sat = [
+        (p.satisfaction, p.satisfaction_probs)
+        for p in preds
+        if p.satisfaction is not None and p.satisfaction_probs is not None
+    ]
     if sat:
-        result.update(
-            satisfaction_metrics([p.satisfaction for p in sat], np.array([p.satisfaction_probs for p in sat]))
-        )
+        result.update(satisfaction_metrics([g for g, _ in sat], np.array([probs for _, probs in sat])))
     gold_sent: list[int] = []
     prob_sent: list[list[float]] = []
     for p in preds:

@@ -170,8 +170,10 @@ class _TransferPairs:
     position are contiguous (a "group"), and each group belongs to one dialogue."""
 
     def __init__(
-        self, labels_per_dialogue: Sequence[Sequence[int]], preds_per_dialogue: Sequence[Sequence[int]]
-    ):
+        self,
+        labels_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+        preds_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+    ) -> None:
         if len(labels_per_dialogue) != len(preds_per_dialogue):
             raise ValueError(
                 f"{len(labels_per_dialogue)} gold dialogues but {len(preds_per_dialogue)} predicted ones"

@@ -232,7 +232,9 @@ def default_jobs() -> int:
         return os.cpu_count() or 1
 
 
-def make_executor(kind: str, *, jobs: int | None = None, address: str | None = None):
+def make_executor(
+    kind: str, *, jobs: int | None = None, address: str | None = None
+) -> LocalExecutor | RayExecutor:
     if kind == "local":
         if address is not None:
             raise ValueError("--address only applies to --executor ray")

@@ -8,9 +8,13 @@ the paper from earlier work have ``registry_name=None`` and are kept for complet
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 # Column order of the paper's Tables 1 and 3 (per dataset block).
 ACCURACY_METRICS: tuple[str, ...] = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3")
+# One dataset's numbers in ACCURACY_METRICS order; a row is (our registry name or None, per dataset).
+Scores: TypeAlias = tuple[float, float, float, float, float]
+PaperRow: TypeAlias = tuple[str | None, dict[str, Scores]]
 METRIC_LABELS: dict[str, str] = {
     "f1": "F1",
     "macro_f1": "Mac.F1",
@@ -56,7 +60,7 @@ class PaperTable:
     title: str
     datasets: tuple[str, str]
     # model display name -> (registry name or None, {dataset: (F1, MF1, GI, GII, GIII)})
-    rows: dict[str, tuple[str | None, dict[str, tuple[float, float, float, float, float]]]]
+    rows: dict[str, PaperRow]
     # Which of our macro-F1 keys matches the code behind the table's numbers.
     macro_f1_key: str
 
@@ -70,7 +74,7 @@ class PaperTable:
         return None
 
 
-def _row(name: str | None, a: tuple, b: tuple, datasets: tuple[str, str]):
+def _row(name: str | None, a: Scores, b: Scores, datasets: tuple[str, str]) -> PaperRow:
     return name, {datasets[0]: a, datasets[1]: b}
 
 

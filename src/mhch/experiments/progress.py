@@ -8,7 +8,7 @@ from types import TracebackType
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, Progress, TextColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn
 
 from mhch.experiments.executors import RunEvent
 
@@ -40,7 +40,7 @@ class GridProgress:
         self.started = time.monotonic()
         self._console = console
         self._progress: Progress | None = None
-        self._task = None
+        self._task: TaskID | None = None
 
     @property
     def left(self) -> int:
@@ -84,7 +84,7 @@ class GridProgress:
         self._refresh()
 
     def _refresh(self) -> None:
-        if self._progress is not None:
+        if self._progress is not None and self._task is not None:
             self._progress.update(
                 self._task,
                 completed=self.skipped + self.done + self.failed,

@@ -110,11 +110,12 @@ def _record(run_dir: Path) -> RunRecord:
     metrics = _read_json(run_dir / METRICS)
     if not isinstance(config, dict) or not isinstance(metrics, dict) or not isinstance(meta, dict):
         raise ValueError("expected JSON objects")
+    meta_fold = meta.get("fold")
     return RunRecord(
         name=run_dir.name,
         model=str(config["model"]),
         data=_data_key(str(config["data"])),
-        fold=int(meta.get("fold") if meta.get("fold") is not None else config.get("fold", 0)),
+        fold=int(meta_fold if meta_fold is not None else config.get("fold", 0)),
         seed=int(config.get("seed", 0)),
         setting=setting_id(config),
         eta_c=_eta_c(config),

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -45,7 +46,7 @@ def summarize(values: Sequence[float]) -> Summary:
     return Summary(mean=float(arr.mean()), std=std, n=len(arr))
 
 
-def _run(test, *args, **kwargs):
+def _run(test: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     # Nearly constant samples make scipy warn about precision loss; the NaN or huge t it
     # then returns is dealt with by _finite, so the warning would only be noise.
     with warnings.catch_warnings():
@@ -53,7 +54,7 @@ def _run(test, *args, **kwargs):
         return test(*args, **kwargs)
 
 
-def _finite(result, kind: str, n_a: int, n_b: int) -> TTest | None:
+def _finite(result: Any, kind: str, n_a: int, n_b: int) -> TTest | None:
     t, p = float(result.statistic), float(result.pvalue)
     if not (math.isfinite(t) and math.isfinite(p)):  # zero variance: the test is undefined
         return None

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeGuard, runtime_checkable
 
 import torch
 
@@ -141,6 +141,6 @@ class StreamingModel(Protocol):
     def stream_step(self, state: Any, utterance: Batch) -> tuple[ModelOutput, Any]: ...
 
 
-def is_streaming(model: torch.nn.Module) -> bool:
+def is_streaming(model: torch.nn.Module) -> TypeGuard[StreamingModel]:
     """True for a model that implements the :class:`StreamingModel` protocol."""
     return isinstance(model, StreamingModel)

@@ -111,6 +111,8 @@ class DAMI(MHCHModel):
     padding. The original's padded computation of the same weights is
     :class:`mhch.models.reference.PaddedDAMI` (benchmark and equivalence tests only)."""
 
+    positions: torch.Tensor  # buffer registered in __init__
+
     def __init__(self, config: DamiConfig, vocab_size: int, embeddings: np.ndarray | None = None) -> None:
         super().__init__()
         self.config = config

@@ -253,6 +253,8 @@ class RSSN(MHCHModel):
     """RSSN over collated batches; encodes the flat utterances packed and scatters their vectors
     into ``config.slots`` slots."""
 
+    position_weights: torch.Tensor  # buffer registered in __init__
+
     def __init__(self, config: RSSNConfig, vocab_size: int, embeddings: np.ndarray | None = None) -> None:
         super().__init__()
         if vocab_size < 2:
@@ -332,6 +334,8 @@ class RSSN(MHCHModel):
         )
 
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
+        # RSSN's forward always fills both (narrows the Optional fields for the type checker).
+        assert output.satisfaction_probs is not None and output.sentiment_probs is not None
         handoff = handoff_nll(output.handoff_probs, batch)
         satisfaction = satisfaction_nll(output.satisfaction_probs, batch)
         total = handoff + self.config.eta_s * satisfaction

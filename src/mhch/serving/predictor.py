@@ -36,7 +36,7 @@ from mhch.data.schema import (
     Role,
     Utterance,
 )
-from mhch.models.base import MHCHModel, is_streaming
+from mhch.models.base import MHCHModel, StreamingModel, is_streaming
 from mhch.serving.batch import predict_dialogues, predict_file
 from mhch.serving.conversations import ConversationSnapshot, ConversationStore, PredictorStats
 from mhch.serving.decisions import UtteranceDecision, decisions_from_output
@@ -101,7 +101,7 @@ class HandoffPredictor:
         described = self.model.describe()
         self.mode: str | None = described["mode"]
         self.preset: str | None = described.get("preset")  # CEM models only
-        self._check_servable()
+        self._stream: StreamingModel = self._check_servable()  # self.model, typed as streaming
         self.model.eval()
         self.threshold = float(run.threshold if threshold is None else threshold)
         if not 0.0 <= self.threshold <= 1.0:
@@ -125,7 +125,8 @@ class HandoffPredictor:
     def idle_seconds(self) -> float:
         return self._conversations.idle_seconds
 
-    def _check_servable(self) -> None:
+    def _check_servable(self) -> StreamingModel:
+        """The model as a StreamingModel, or NotServableError saying why it cannot be served live."""
         mode = f" (mode {self.mode!r})" if self.mode else ""
         if not self.model.is_causal:
             raise NotServableError(
@@ -144,6 +145,7 @@ class HandoffPredictor:
             raise NotServableError(
                 f"model {self.model_name!r}{mode} has no streaming support: {err}"
             ) from None
+        return self.model
 
     def warm_up(self) -> None:
         """Load lazy resources (jieba dictionaries, SnowNLP models, torch kernels) now, so
@@ -155,9 +157,9 @@ class HandoffPredictor:
             features = {name: neutral[name] for name in self._inputs.required}
             utterances = [self.make_utterance(Role.CUSTOMER, token_ids=[1], features=features)]
         with self._lock, torch.no_grad():
-            state = self.model.init_stream()
+            state = self._stream.init_stream()
             for utterance in utterances:
-                _, state = self.model.stream_step(
+                _, state = self._stream.stream_step(
                     state, collate([Dialogue("warm-up", [utterance])], self.truncation)
                 )
 
@@ -192,11 +194,11 @@ class HandoffPredictor:
                 )
             # Checked before any state changes: a bad utterance leaves the conversation as it was.
             utterance = self.make_utterance(role, text, token_ids, features)
-            state = self.model.init_stream() if conversation is None else conversation.state
+            state = self._stream.init_stream() if conversation is None else conversation.state
             batch = collate([Dialogue(conversation_id, [utterance])], self.truncation)
             with torch.no_grad():
                 try:
-                    output, state = self.model.stream_step(state, batch)
+                    output, state = self._stream.stream_step(state, batch)
                 except NotImplementedError as err:
                     raise NotServableError(f"model {self.model_name!r} cannot stream: {err}") from None
             decision = decisions_from_output(output, 0, 1, [utterance.role], self.threshold, index)[0]

@@ -65,7 +65,7 @@ def parse_target(spec: str) -> tuple[Target, float | None]:
         raise ValueError(f"threshold target {spec!r} needs a number, e.g. {name}=0.4") from None
     if not 0.0 <= value <= 1.0:
         raise ValueError(f"threshold target {spec!r}: the value must be in [0, 1]")
-    return name, value  # type: ignore[return-value]
+    return name, value
 
 
 def _flatten(

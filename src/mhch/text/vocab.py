@@ -41,7 +41,7 @@ class Vocabulary:
         tokens = list(tokens)
         if tokens[:2] != [PAD_TOKEN, UNK_TOKEN]:
             raise ValueError(f"a vocabulary must start with {PAD_TOKEN!r}, {UNK_TOKEN!r}")
-        index = {}
+        index: dict[str, int] = {}
         for i, token in enumerate(tokens):
             if token in index:
                 raise ValueError(f"token {token!r} appears twice in the vocabulary (ids {index[token]}, {i})")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from enum import Enum
+from pathlib import Path
 from typing import Any, TypeVar
 
 from mhch.data.safe_pickle import UnsafePickleError, load_pickles
@@ -53,9 +54,11 @@ def record_guard(where: str) -> Iterator[None]:
 __all__ = ["DatasetError", "check_length", "map_code", "record_guard"]
 
 
-def load_split_pickles(path: Any, count: int) -> list[object]:
+def load_split_pickles(path: Path | str, count: int) -> list[Any]:
     """The ``count`` consecutive pickles of one split file, through the restricted unpickler.
-    Refused globals stay ``UnsafePickleError``; any other problem becomes a ``DatasetError``."""
+    Refused globals stay ``UnsafePickleError``; any other problem becomes a ``DatasetError``.
+    The objects are unchecked (hence ``Any``): readers index them inside ``record_guard``,
+    which turns a wrong shape or type into a ``DatasetError``."""
     try:
         return load_pickles(path, count)
     except UnsafePickleError:
