@@ -1,4 +1,4 @@
-"""The README's setup and test commands are the ones CI runs."""
+"""The README's setup, test and lint commands are the ones CI runs."""
 
 import re
 from pathlib import Path
@@ -15,6 +15,6 @@ def _ci_command(name: str) -> str:
 
 def test_readme_shows_the_commands_ci_runs() -> None:
     readme = (REPO / "README.md").read_text()
-    for name in ("SETUP", "TEST"):
+    for name in ("SETUP", "TEST", "LINT"):
         command = _ci_command(name)
         assert f"\n{command}\n" in readme, f"README lacks the CI {name.lower()} command {command!r}"
