@@ -22,7 +22,7 @@ from mhch.data.schema import Dialogue, Handoff, Role, Utterance
 REPO = Path(__file__).resolve().parents[2]
 FIXTURE = REPO / "tests" / "fixtures" / "raw_dialogues.jsonl"
 
-# data README §1
+# docs/data.md §1
 CLOTHING_SHA256 = {
     "clothing/eval.pkl": "89967a38492b9728d9bee6663d4e493bfc5f1fce57ea2b2cc8ce13c0765f3e5f",
     "clothing/test.pkl": "8d84fe564b50cd43e865c58683c67ea5f0b302746ff0790416b5e3d5ac0ff804",

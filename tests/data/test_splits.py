@@ -45,7 +45,7 @@ def test_splits_ignore_the_global_seed(clothing) -> None:
 
 
 def test_clothing_duplicate_pairs_stay_together(clothing) -> None:
-    """data README §4.1: eval #76 = #263 and test #127 = #252 (same word ids, different labels)."""
+    """docs/data.md §4.1: eval #76 = #263 and test #127 = #252 (same word ids, different labels)."""
     pairs = [("eval_76", "eval_263"), ("test_127", "test_252")]
     by_id = {d.id: d for d in clothing.all_dialogues()}
     for a, b in pairs:

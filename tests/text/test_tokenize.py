@@ -34,7 +34,7 @@ def test_pos_tags_follow_the_clothing_pos2id_order() -> None:
     tokens, tags = tokenize_with_pos("我买的衣服")
     assert tokens == ["我", "买", "的", "衣服"]
     assert tags == ["r", "v", "uj", "n"]
-    assert pos_ids(tags) == [8, 7, 5, 3]  # data README §3.3: r 8, v 7, uj 5, n 3
+    assert pos_ids(tags) == [8, 7, 5, 3]  # docs/data.md §3.3: r 8, v 7, uj 5, n 3
     assert pos_ids(["pad", "rz", "no-such-tag"]) == [0, 51, 0]
     assert len(POS2ID) == 52
 

@@ -1,8 +1,8 @@
 """Named datasets: where their files live, where they came from, and how to load them.
 
-Paths are relative to a data directory (``resolve_data_dir``). Checksums come from the
-data README (§1 sha256, §8 git blob ids); they are checked by ``mhch data verify`` and by
-downloads, never on load, so loading stays fast.
+Paths are relative to a data directory (``resolve_data_dir``). Checksums are those of the
+original repositories' blobs (docs/data.md §1 sha256, §8 git blob ids); they are checked by
+``mhch data verify`` and by downloads, never on load, so loading stays fast.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Unseen tokens count 1, as in the original. Values are clipped to 1 (a token can 
 frequent than anything the training split put in that slot). Positions past the last slot
 use the last slot's scale; slots no training utterance reached use the largest slot scale.
 
-POS: jieba tag names mapped with the clothing vocabulary's ``pos2id`` (data README §3.3),
+POS: jieba tag names mapped with the clothing vocabulary's ``pos2id`` (docs/data.md §3.3),
 so raw-text DAMI runs use the same 52 ids as the shipped pickles; unknown tags are 0.
 """
 
@@ -22,7 +22,7 @@ from typing import Any
 
 TF_SLOTS = 50  # DAMI's token slots per utterance
 
-# pos2id of clothing/vocab.pkl, in id order (data README §3.3): pad 0, x 1, eng 2, ...
+# pos2id of clothing/vocab.pkl, in id order (docs/data.md §3.3): pad 0, x 1, eng 2, ...
 POS_TAGS: tuple[str, ...] = (
     "pad", "x", "eng", "n", "p", "uj", "y", "v", "r", "c", "d", "ul", "mq", "m", "zg", "a",
     "nr", "t", "uz", "f", "e", "ns", "l", "an", "q", "s", "i", "vn", "j", "df", "u", "nrfg",

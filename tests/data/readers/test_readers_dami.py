@@ -1,4 +1,4 @@
-"""DAMI pickle reader: the real clothing files against the data README, crafted bad files."""
+"""DAMI pickle reader: the real clothing files against docs/data.md §3.2, crafted bad files."""
 
 from __future__ import annotations
 

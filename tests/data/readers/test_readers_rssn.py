@@ -1,4 +1,4 @@
-"""RSSN pickle reader: the real makeup2 files against the data README, crafted bad files."""
+"""RSSN pickle reader: the real makeup2 files against docs/data.md §3.4, crafted bad files."""
 
 from __future__ import annotations
 

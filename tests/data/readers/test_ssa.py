@@ -1,4 +1,4 @@
-"""SSA zip reader: the real makeup archive against the data README, crafted bad files."""
+"""SSA zip reader: the real makeup archive against docs/data.md §3.5, crafted bad files."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def test_ssa_makeup_counts_match_the_readme(ssa_makeup) -> None:
 
 
 def test_ssa_makeup_dev_is_makeup2_eval(ssa_makeup, makeup2) -> None:
-    """data README §6: same dialogues in the same order, once the codes are mapped."""
+    """docs/data.md §6: same dialogues in the same order, once the codes are mapped."""
     for ssa, rssn in zip(ssa_makeup.parts["eval"], makeup2.parts["eval"], strict=True):
         assert ssa.id == rssn.id
         assert ssa.satisfaction is rssn.satisfaction

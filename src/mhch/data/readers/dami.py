@@ -1,6 +1,6 @@
 """DAMI pickles (Clothing, Makeup1) and the ``vocab.pkl`` both original repositories ship.
 
-A split file is eight pickles in a row (data README §3.2): word ids [n, 50], roles
+A split file is eight pickles in a row (docs/data.md §3.2): word ids [n, 50], roles
 (0 = customer), TF [N, 30, 50], POS ids [n, 50], sentiment score [N, 30], raw lengths,
 dialogue lengths, labels (1 = transferable). Features arrays are padded to 30 utterances.
 """

@@ -1,4 +1,4 @@
-"""RSSN / CEM pickles (Makeup2, Clothes): eight pickles in a row (data README §3.4).
+"""RSSN / CEM pickles (Makeup2, Clothes): eight pickles in a row (docs/data.md §3.4).
 
 Word ids [n, 64], token lengths (capped at 64), dialogue lengths (capped at 50), session
 ids, roles (1 = customer), labels (1 = transferable), sentiment (0/1/2), satisfaction (0/1/2).
