@@ -85,35 +85,24 @@ class LoadedDataset:
         return [d for part in self.parts.values() for d in part]
 
 
-def _dami(name: str, folder: str, nb_words: int, blobs: dict[str, str], sha: dict[str, str]) -> DatasetSpec:
-    files = tuple(
-        DataFile(
-            role,
-            f"{name}/{role}.pkl",
-            DAMI_REPO,
-            DAMI_COMMIT,
-            f"data/{folder}/{role}.pkl",
-            blob,
-            sha.get(role),
-        )
+def _pickle_files(
+    name: str, repo: str, commit: str, repo_folder: str, blobs: dict[str, str], sha: dict[str, str]
+) -> tuple[DataFile, ...]:
+    """One ``{role}.pkl`` per entry of ``blobs``, kept under ``{name}/`` and published in
+    ``repo_folder`` of ``repo`` at ``commit``."""
+    return tuple(
+        DataFile(role, f"{name}/{role}.pkl", repo, commit, f"{repo_folder}/{role}.pkl", blob, sha.get(role))
         for role, blob in blobs.items()
     )
+
+
+def _dami(name: str, folder: str, nb_words: int, blobs: dict[str, str], sha: dict[str, str]) -> DatasetSpec:
+    files = _pickle_files(name, DAMI_REPO, DAMI_COMMIT, f"data/{folder}", blobs, sha)
     return DatasetSpec(name, FORMAT_DAMI, f"DAMI {folder} (AAAI 2021), DAMI pickle format", files, nb_words)
 
 
 def _rssn(name: str, folder: str, nb_words: int, blobs: dict[str, str], sha: dict[str, str]) -> DatasetSpec:
-    files = tuple(
-        DataFile(
-            role,
-            f"{name}/{role}.pkl",
-            RSSN_REPO,
-            RSSN_COMMIT,
-            f"MHCH_SSA/{folder}/{role}.pkl",
-            blob,
-            sha.get(role),
-        )
-        for role, blob in blobs.items()
-    )
+    files = _pickle_files(name, RSSN_REPO, RSSN_COMMIT, f"MHCH_SSA/{folder}", blobs, sha)
     return DatasetSpec(
         name, FORMAT_RSSN, f"RSSN/CEM {folder} (EMNLP 2021/2022), RSSN pickle format", files, nb_words
     )

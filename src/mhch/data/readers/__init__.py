@@ -40,6 +40,14 @@ def check_length(values: Sequence[Any] | Any, expected: int, what: str, where: s
         raise DatasetError(f"{where}: {what} has {actual} entries but the dialogue has {expected} utterances")
 
 
+def int_list(values: Any, what: str, where: str) -> list[int]:
+    """A per-utterance field of unchecked pickled data as plain ints, or a DatasetError naming it."""
+    try:
+        return [int(v) for v in values]
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: {what} must be a list of integers") from None
+
+
 @contextmanager
 def record_guard(where: str) -> Iterator[None]:
     """Turn a stray type/shape error while parsing one record into a DatasetError naming it."""
@@ -51,7 +59,7 @@ def record_guard(where: str) -> Iterator[None]:
         raise DatasetError(f"{where}: malformed record ({type(err).__name__}: {err})") from None
 
 
-__all__ = ["DatasetError", "check_length", "map_code", "record_guard"]
+__all__ = ["DatasetError", "check_length", "int_list", "map_code", "record_guard"]
 
 
 def load_split_pickles(path: Path | str, count: int) -> list[Any]:

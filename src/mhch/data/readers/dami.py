@@ -12,7 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mhch.data.readers import DatasetError, check_length, load_split_pickles, map_code, record_guard
+from mhch.data.readers import (
+    DatasetError,
+    check_length,
+    int_list,
+    load_split_pickles,
+    map_code,
+    record_guard,
+)
 from mhch.data.safe_pickle import VocabRecord, load_pickles
 from mhch.data.schema import (
     FEATURE_POS,
@@ -60,13 +67,6 @@ def read_vocab(path: Path) -> VocabInfo:
         size = int(embeddings.shape[0])
     pos2id = {str(k): int(v) for k, v in (getattr(vocab, "pos2id", None) or {}).items()}
     return VocabInfo(size=size, embeddings=embeddings, pos2id=pos2id)
-
-
-def _int_list(values: object, what: str, where: str) -> list[int]:
-    try:
-        return [int(v) for v in values]  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise DatasetError(f"{where}: {what} must be a list of integers") from None
 
 
 def read_dami_pickle(path: Path, split: str) -> list[Dialogue]:
@@ -136,9 +136,9 @@ def _dialogue(
         raise DatasetError(f"{where}: POS array has shape {tags.shape}, word ids {words.shape}")
     for what, values in (("roles", roles), ("raw lengths", raw_lengths), ("labels", labels)):
         check_length(values, count, what, where)
-    role_codes = _int_list(roles, "roles", where)
-    label_codes = _int_list(labels, "labels", where)
-    lengths = _int_list(raw_lengths, "raw lengths", where)
+    role_codes = int_list(roles, "roles", where)
+    label_codes = int_list(labels, "labels", where)
+    lengths = int_list(raw_lengths, "raw lengths", where)
 
     utterances = []
     for j in range(count):

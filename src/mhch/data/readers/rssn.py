@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mhch.data.readers import DatasetError, check_length, load_split_pickles, map_code, record_guard
+from mhch.data.readers import (
+    DatasetError,
+    check_length,
+    int_list,
+    load_split_pickles,
+    map_code,
+    record_guard,
+)
 from mhch.data.readers.dami import HANDOFF_CODES
 from mhch.data.schema import FEATURE_RAW_LENGTH, Dialogue, Role, Satisfaction, Sentiment, Utterance
 
@@ -21,13 +28,6 @@ RSSN_MAX_UTTERANCES = 50  # the stored dialogue-length field is capped here
 RSSN_ROLES = {0: Role.AGENT, 1: Role.CUSTOMER}
 RSSN_SENTIMENT = {0: Sentiment.NEGATIVE, 1: Sentiment.NEUTRAL, 2: Sentiment.POSITIVE}
 RSSN_SATISFACTION = {0: Satisfaction.UNSATISFIED, 1: Satisfaction.MET, 2: Satisfaction.WELL_SATISFIED}
-
-
-def _int_list(values: object, what: str, where: str) -> list[int]:
-    try:
-        return [int(v) for v in values]  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise DatasetError(f"{where}: {what} must be a list of integers") from None
 
 
 def read_rssn_pickle(path: Path) -> list[Dialogue]:
@@ -77,10 +77,10 @@ def _dialogue(
         ("sentiment", sentiments),
     ):
         check_length(values, count, what, where)
-    lengths = _int_list(token_lengths, "token lengths", where)
-    role_codes = _int_list(roles, "roles", where)
-    label_codes = _int_list(labels, "labels", where)
-    senti_codes = _int_list(sentiments, "sentiment", where)
+    lengths = int_list(token_lengths, "token lengths", where)
+    role_codes = int_list(roles, "roles", where)
+    label_codes = int_list(labels, "labels", where)
+    senti_codes = int_list(sentiments, "sentiment", where)
 
     utterances = []
     for j in range(count):
