@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from mhch.cli.output import fail
 from mhch.data.download import (
     ABSENT,
     DOWNLOADED,
@@ -29,8 +30,6 @@ from mhch.data.stats import dataset_stats, stats_table
 data_commands = typer.Typer()  # merged into `mhch data` by mhch.cli.main
 
 console = Console()
-errors = Console(stderr=True)
-ERROR_EXIT = 2
 
 DataDirOption = Annotated[
     Path | None,
@@ -45,8 +44,7 @@ def _clean_errors() -> Iterator[None]:
     try:
         yield
     except (ValueError, OSError) as err:  # DatasetError, MissingDataError, UnsafePickleError included
-        errors.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(ERROR_EXIT) from None
+        raise fail(str(err)) from None
 
 
 def _run(action: Callable[[], _T]) -> _T:
@@ -94,8 +92,7 @@ def download(
     results = _run(lambda: download_dataset(name, data_dir, base_url, on_result=report))
     failed = [r for r in results if r.status == FAILED]
     if failed:
-        errors.print(f"error: {len(failed)} of {len(results)} files of {name!r} could not be downloaded")
-        raise typer.Exit(ERROR_EXIT)
+        raise fail(f"{len(failed)} of {len(results)} files of {name!r} could not be downloaded")
 
 
 @data_commands.command("verify")
@@ -107,11 +104,9 @@ def verify(name: Annotated[str, typer.Argument()], data_dir: DataDirOption = Non
         console.print(f"{r.path}: {r.status}{detail}", markup=False, highlight=False)
     bad = [r for r in results if r.status == MISMATCH]
     if bad:
-        errors.print(f"error: {len(bad)} file(s) of {name!r} do not match their published checksum")
-        raise typer.Exit(ERROR_EXIT)
+        raise fail(f"{len(bad)} file(s) of {name!r} do not match their published checksum")
     if all(r.status == ABSENT for r in results):
-        errors.print(f"error: no file of {name!r} is present under {resolve_data_dir(data_dir)}")
-        raise typer.Exit(ERROR_EXIT)
+        raise fail(f"no file of {name!r} is present under {resolve_data_dir(data_dir)}")
 
 
 @data_commands.command("stats")

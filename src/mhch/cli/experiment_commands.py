@@ -9,20 +9,13 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from mhch.cli.output import EXIT_INTERRUPTED, EXIT_RUNS_FAILED, fail
+
 # Merged into the `mhch` app by mhch.cli.main.
 commands = typer.Typer()
 
-EXIT_RUNS_FAILED = 1
-EXIT_LIBRARY_ERROR = 2
-EXIT_INTERRUPTED = 130
-
 _err = Console(stderr=True, soft_wrap=True)
 _out = Console(soft_wrap=True)
-
-
-def _fail(message: str) -> typer.Exit:
-    _err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
-    return typer.Exit(EXIT_LIBRARY_ERROR)
 
 
 def _split(values: list[str] | None) -> list[str] | None:
@@ -39,7 +32,7 @@ def _ints(values: list[str] | None, option: str) -> list[int] | None:
     try:
         return [int(v) for v in items]
     except ValueError:
-        raise _fail(f"{option} takes integers, got {', '.join(items)}") from None
+        raise fail(f"{option} takes integers, got {', '.join(items)}") from None
 
 
 @commands.command("reproduce")
@@ -105,7 +98,7 @@ def reproduce(
         _err.print("interrupted: complete runs are kept; run the same command again to resume")
         raise typer.Exit(EXIT_INTERRUPTED) from None
     except (ValueError, KeyError, OSError, RuntimeError) as err:
-        raise _fail(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)) from None
+        raise fail(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)) from None
 
     ran = len(result.results)
     _out.print(
@@ -130,7 +123,7 @@ def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output direc
     try:
         result = build_report(out)
     except (ValueError, OSError) as err:
-        raise _fail(str(err)) from None
+        raise fail(str(err)) from None
     _out.print(f"report: {result.path} ({result.n_runs} runs, {len(result.figures)} figures)")
     if result.n_incomplete:
         _out.print(f"{result.n_incomplete} incomplete run(s) left out", highlight=False)

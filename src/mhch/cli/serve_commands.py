@@ -8,11 +8,11 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
-from rich.markup import escape
+
+from mhch.cli.output import fail
 
 commands = typer.Typer()
 
-EXIT_LIBRARY_ERROR = 2
 LIBRARY_ERRORS = (ValueError, KeyError, OSError, NotImplementedError)
 
 _err = Console(stderr=True)
@@ -22,8 +22,7 @@ _out = Console()
 def _fail(err: BaseException) -> typer.Exit:
     message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
     message = " ".join(line.strip() for line in message.strip().splitlines()) or type(err).__name__
-    _err.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
-    return typer.Exit(EXIT_LIBRARY_ERROR)
+    return fail(message)
 
 
 def _check_threshold(threshold: float | None) -> None:

@@ -17,6 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from mhch.cli.output import fail
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.schema import Dialogue
 from mhch.data.synth import iter_dialogues
@@ -24,8 +25,7 @@ from mhch.data.synth import iter_dialogues
 data_commands = typer.Typer()  # merged into `mhch data` by mhch.cli.main
 
 console = Console()
-errors = Console(stderr=True)
-ERROR_EXIT = 2
+errors = Console(stderr=True)  # the progress display
 
 
 def _counted(dialogues: Iterable[Dialogue], progress: Progress, task: TaskID) -> Iterator[Dialogue]:
@@ -47,21 +47,9 @@ def synth(
 ) -> None:
     """Generate synthetic dialogues with a known causal structure, streaming them to a file."""
     if not out.parent.is_dir():
-        errors.print(
-            f"error: output directory {out.parent} does not exist",
-            markup=False,
-            highlight=False,
-            soft_wrap=True,
-        )
-        raise typer.Exit(ERROR_EXIT)
+        raise fail(f"output directory {out.parent} does not exist")
     if out.is_dir():
-        errors.print(
-            f"error: {out} is a directory, expected a file path",
-            markup=False,
-            highlight=False,
-            soft_wrap=True,
-        )
-        raise typer.Exit(ERROR_EXIT)
+        raise fail(f"{out} is a directory, expected a file path")
     progress = Progress(
         TextColumn("synthesising"),
         BarColumn(),
@@ -75,8 +63,7 @@ def synth(
             task = progress.add_task("synth", total=n)
             written = write_jsonl(_counted(iter_dialogues(n, seed, start=start), progress, task), out)
     except OSError as err:
-        errors.print(f"error: cannot write {out}: {err}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(ERROR_EXIT) from None
+        raise fail(f"cannot write {out}: {err}") from None
     console.print(
         f"wrote {written} synthetic dialogues (seed {seed}) to {out}", markup=False, highlight=False
     )

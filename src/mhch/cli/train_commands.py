@@ -13,6 +13,8 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
+from mhch.cli.output import EXIT_INTERRUPTED, fail
+
 commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
 
 
@@ -35,16 +37,8 @@ HEADLINE_KEYS = (
     "sentiment_accuracy",
     "sentiment_macro_f1",
 )
-EXIT_LIBRARY_ERROR = 2
-EXIT_INTERRUPTED = 130
-
 _err = Console(stderr=True)
 _out = Console()
-
-
-def _fail(message: str) -> typer.Exit:
-    _err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
-    return typer.Exit(EXIT_LIBRARY_ERROR)
 
 
 def _library_error(err: BaseException) -> typer.Exit:
@@ -52,11 +46,11 @@ def _library_error(err: BaseException) -> typer.Exit:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in err.errors()
         )
-        return _fail(f"invalid {err.title}: {problems}")
+        return fail(f"invalid {err.title}: {problems}")
     if isinstance(err, KeyError) and err.args:
-        return _fail(str(err.args[0]))
+        return fail(str(err.args[0]))
     text = str(err).strip().splitlines()
-    return _fail(" ".join(line.strip() for line in text) or type(err).__name__)
+    return fail(" ".join(line.strip() for line in text) or type(err).__name__)
 
 
 LIBRARY_ERRORS = (ValueError, KeyError, OSError, FloatingPointError, NotImplementedError)

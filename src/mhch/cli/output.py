@@ -1,0 +1,24 @@
+"""What every command module shares: the exit codes and the one-line error report.
+
+A library error never reaches the user as a traceback: the command prints ``error: ...`` on
+stderr and exits with EXIT_LIBRARY_ERROR, whichever command it was.
+"""
+
+from __future__ import annotations
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+EXIT_RUNS_FAILED = 1  # mhch reproduce: some runs failed (the others are kept)
+EXIT_LIBRARY_ERROR = 2  # bad arguments or data, or any other error the library reports
+EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT); the command can be rerun to resume
+
+_stderr = Console(stderr=True)
+
+
+def fail(message: str) -> typer.Exit:
+    """Print ``error: message`` on stderr (the message verbatim, never read as markup) and
+    return the ``typer.Exit`` for the caller to raise."""
+    _stderr.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    return typer.Exit(EXIT_LIBRARY_ERROR)
