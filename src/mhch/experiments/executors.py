@@ -15,12 +15,12 @@ import os
 import re
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 if TYPE_CHECKING:  # a worker process imports this module: keep it free of torch until it trains
     from mhch.training.config import RunConfig
@@ -56,6 +56,8 @@ class RunEvent:
 
 
 OnUpdate = Callable[[RunEvent], None]
+Outcome = tuple[dict[str, float] | None, str | None]  # (metrics, None) or (None, error)
+_Handle = TypeVar("_Handle")  # a Future or a Ray ObjectRef
 
 
 def _limit_threads() -> None:
@@ -76,7 +78,7 @@ def train_in_worker(config: dict[str, Any], run_dir: str) -> dict[str, float]:
     return train_run(RunConfig.model_validate(config), Path(run_dir), progress=False)
 
 
-def _call(worker: Worker, config: dict[str, Any], run_dir: str) -> tuple[dict[str, float] | None, str | None]:
+def _call(worker: Worker, config: dict[str, Any], run_dir: str) -> Outcome:
     """Run the worker and turn any exception into a message, so a broken run cannot take the
     pool (or a Ray task's error wrapping) down with it."""
     try:
@@ -88,7 +90,7 @@ def _call(worker: Worker, config: dict[str, Any], run_dir: str) -> tuple[dict[st
         return None, f"{detail}{at}"
 
 
-def _result(job: RunJob, outcome: tuple[dict | None, str | None], started: float) -> RunResult:
+def _result(job: RunJob, outcome: Outcome, started: float) -> RunResult:
     metrics, error = outcome
     seconds = time.monotonic() - started
     if error is not None:
@@ -101,6 +103,43 @@ def _emit(on_update: OnUpdate | None, event: RunEvent) -> None:
         on_update(event)
 
 
+def _schedule(
+    jobs: Sequence[RunJob],
+    capacity: int,
+    in_flight: dict[_Handle, tuple[RunJob, float]],
+    submit: Callable[[dict[str, Any], str], _Handle],
+    ready: Callable[[], Iterable[_Handle]],
+    outcome: Callable[[_Handle], Outcome],
+    on_update: OnUpdate | None,
+) -> list[RunResult]:
+    """The loop both executors run: keep at most ``capacity`` jobs in flight, take the ones
+    ``ready`` reports finished (it waits up to a tick), record each as done or failed, and
+    tick the display. ``in_flight`` belongs to the caller, which cancels what is left in it
+    when interrupted; ``submit`` starts a job, ``outcome`` reads a finished one."""
+    results: list[RunResult] = []
+    pending = list(jobs)
+    while pending or in_flight:
+        while pending and len(in_flight) < capacity:
+            job = pending.pop(0)
+            handle = submit(job.config.model_dump(mode="json"), str(job.run_dir))
+            in_flight[handle] = (job, time.monotonic())
+            _emit(on_update, RunEvent("started", job))
+        for handle in ready():
+            job, started = in_flight.pop(handle)
+            result = _result(job, outcome(handle), started)
+            results.append(result)
+            _emit(on_update, RunEvent(result.status, job, result))
+        _emit(on_update, RunEvent("tick"))
+    return results
+
+
+def _future_outcome(future: Future[Outcome]) -> Outcome:
+    try:
+        return future.result()
+    except Exception as err:  # the worker process itself died
+        return None, f"worker process failed: {err!r}"
+
+
 class LocalExecutor:
     """Worker processes on this machine (``spawn`` start method, so each run starts clean)."""
 
@@ -109,32 +148,21 @@ class LocalExecutor:
         self.worker = worker
 
     def run(self, jobs: Sequence[RunJob], on_update: OnUpdate | None = None) -> list[RunResult]:
-        results: list[RunResult] = []
         if not jobs:
-            return results
-        pending = list(jobs)
-        in_flight: dict[Future, tuple[RunJob, float]] = {}
+            return []
+        in_flight: dict[Future[Outcome], tuple[RunJob, float]] = {}
         workers = min(self.jobs, len(jobs))
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
         try:
-            while pending or in_flight:
-                while pending and len(in_flight) < workers:
-                    job = pending.pop(0)
-                    config = job.config.model_dump(mode="json")
-                    future = pool.submit(_call, self.worker, config, str(job.run_dir))
-                    in_flight[future] = (job, time.monotonic())
-                    _emit(on_update, RunEvent("started", job))
-                finished, _ = wait(in_flight, timeout=TICK_SECONDS, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    job, started = in_flight.pop(future)
-                    try:
-                        outcome = future.result()
-                    except Exception as err:  # the worker process itself died
-                        outcome = (None, f"worker process failed: {err!r}")
-                    result = _result(job, outcome, started)
-                    results.append(result)
-                    _emit(on_update, RunEvent(result.status, job, result))
-                _emit(on_update, RunEvent("tick"))
+            results = _schedule(
+                jobs,
+                workers,
+                in_flight,
+                lambda config, run_dir: pool.submit(_call, self.worker, config, run_dir),
+                lambda: wait(in_flight, timeout=TICK_SECONDS, return_when=FIRST_COMPLETED)[0],
+                _future_outcome,
+                on_update,
+            )
         except BaseException:
             # Ctrl-C: queue nothing more; runs in flight resume from their checkpoints later.
             pool.shutdown(wait=False, cancel_futures=True)
@@ -186,27 +214,24 @@ class RayExecutor:
             # leaves little half-done work.
             capacity = max(1, int(ray.cluster_resources().get("CPU", self.jobs)))
             remote_call = ray.remote(num_cpus=1, max_retries=0)(_call)
-            pending = list(jobs)
             in_flight: dict[Any, tuple[RunJob, float]] = {}
+
+            def outcome(ref: Any) -> Outcome:
+                try:
+                    return ray.get(ref)
+                except Exception as err:  # the task's worker died or could not unpickle it
+                    return None, f"ray task failed: {_plain(err)}"
+
             try:
-                while pending or in_flight:
-                    while pending and len(in_flight) < capacity:
-                        job = pending.pop(0)
-                        config = job.config.model_dump(mode="json")
-                        ref = remote_call.remote(self.worker, config, str(job.run_dir))
-                        in_flight[ref] = (job, time.monotonic())
-                        _emit(on_update, RunEvent("started", job))
-                    ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=TICK_SECONDS)
-                    for ref in ready:
-                        job, started = in_flight.pop(ref)
-                        try:
-                            outcome = ray.get(ref)
-                        except Exception as err:  # the task's worker died or could not unpickle it
-                            outcome = (None, f"ray task failed: {_plain(err)}")
-                        result = _result(job, outcome, started)
-                        results.append(result)
-                        _emit(on_update, RunEvent(result.status, job, result))
-                    _emit(on_update, RunEvent("tick"))
+                results = _schedule(
+                    jobs,
+                    capacity,
+                    in_flight,
+                    lambda config, run_dir: remote_call.remote(self.worker, config, run_dir),
+                    lambda: ray.wait(list(in_flight), num_returns=1, timeout=TICK_SECONDS)[0],
+                    outcome,
+                    on_update,
+                )
             except BaseException:
                 for ref in in_flight:
                     ray.cancel(ref, force=True)
