@@ -10,19 +10,30 @@ RUN/best.safetensors  weights of the selected epoch
 RUN/metrics.json      test metrics + selected_epoch + validation_best; presence = complete
 RUN/vocab.json        vocabulary of raw-text runs
 RUN/threshold.json    optional {"threshold": p} chosen after training; overrides config.threshold
+RUN/.lock             held by the one process writing the run (see :func:`run_lock`)
 ```
+
+:func:`check_run_dir` checks config, meta, vocabulary and weights against each other before
+anything is allocated; ``load_run`` (and so ``mhch evaluate``, ``predict`` and ``serve``) runs
+it first, so a damaged or hand-edited run directory is refused with an error naming the file.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import Any
 
+import torch
+from filelock import FileLock, Timeout
 from pydantic import ValidationError
+from safetensors import safe_open
 
 import mhch
 from mhch.catalog import DataInfo, ModelConfig, build_model
@@ -30,7 +41,6 @@ from mhch.data.batching import Truncation
 from mhch.models.base import MHCHModel
 from mhch.training.checkpoint import load_weights, read_json
 from mhch.training.config import RunConfig
-from mhch.training.data import data_info_from_dict
 
 __all__ = [
     "BEST_WEIGHTS",
@@ -41,11 +51,16 @@ __all__ = [
     "METRICS",
     "THRESHOLD",
     "VOCAB",
+    "LOCK",
+    "CheckedRun",
     "LoadedRun",
     "RunDirError",
+    "RunLockedError",
+    "check_run_dir",
     "code_version",
     "is_complete",
     "load_run",
+    "run_lock",
 ]
 
 CONFIG = "config.json"
@@ -56,10 +71,38 @@ BEST_WEIGHTS = "best.safetensors"
 METRICS = "metrics.json"
 VOCAB = "vocab.json"
 THRESHOLD = "threshold.json"
+LOCK = ".lock"  # a dot name: never mistaken for a run file, and not a ``.*.tmp`` temp file
 
 
 class RunDirError(ValueError):
     """A run directory that is missing, incomplete or inconsistent."""
+
+
+class RunLockedError(RunDirError):
+    """Another process holds the run directory's writer lock."""
+
+
+@contextmanager
+def run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold ``RUN/.lock`` exclusively for the block: one writer per run directory. A second
+    process fails at once (no waiting: it would only redo what the first one is doing). The
+    lock is an OS file lock, so a killed holder releases it; the file itself stays."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # thread_local=False and is_singleton=False: every call takes its own OS-level lock, so a
+    # second train_run in this very process is refused like one in another process.
+    lock = FileLock(run_dir / LOCK, timeout=0, thread_local=False, is_singleton=False)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunLockedError(
+            f"{run_dir} is being written by another mhch run (it holds {run_dir / LOCK}); "
+            "wait for it to finish, or choose another --out directory"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 @dataclass
@@ -140,21 +183,170 @@ def load_vocab(path: Path) -> Any:
     return Vocabulary.load(path)
 
 
-def load_run(run_dir: Path) -> LoadedRun:
-    """Rebuild the model of a run directory with its selected (best) weights, in eval mode."""
+@dataclass
+class CheckedRun:
+    """What :func:`check_run_dir` read and found consistent; nothing large is allocated."""
+
+    run_dir: Path
+    config: RunConfig
+    meta: dict[str, Any]
+    data_info: DataInfo  # embeddings=None: the pretrained table only initialises weights the file replaces
+    vocab: Any | None
+    raw_text: bool
+
+
+_DATA_INFO_INTS = ("vocab_size", "pos_vocab_size")
+_DATA_INFO_FLAGS = (
+    "has_term_frequency",
+    "has_pos",
+    "has_sentiment_score",
+    "has_satisfaction",
+    "has_sentiment_labels",
+)
+
+
+def _whole_number(value: Any) -> int | None:
+    """``value`` as an int when it is one (1e9 parsed from JSON is a float), else None."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
+        return None
+    return int(value)
+
+
+def _check_data_info(raw: Any, path: Path) -> DataInfo:
+    """meta.json's data_info, every field type- and range-checked (a hand-edited or damaged
+    meta.json must not reach the model builder)."""
+    where = f"{path}: data_info"
+    if not isinstance(raw, dict):
+        raise RunDirError(f"{where} must be a JSON object, got {raw!r}")
+    fields: dict[str, Any] = {}
+    for name in _DATA_INFO_INTS:
+        if name not in raw and name != "vocab_size":
+            continue
+        value = _whole_number(raw.get(name))
+        if value is None or value < 1:
+            raise RunDirError(f"{where}.{name} must be a positive integer, got {raw.get(name)!r}")
+        fields[name] = value
+    for name in _DATA_INFO_FLAGS:
+        if name in raw:
+            if not isinstance(raw[name], bool):
+                raise RunDirError(f"{where}.{name} must be true or false, got {raw[name]!r}")
+            fields[name] = raw[name]
+    shape = raw.get("embeddings_shape")
+    if shape is not None:
+        dims = [_whole_number(d) for d in shape] if isinstance(shape, list) else []
+        if len(dims) != 2 or any(d is None or d < 1 for d in dims):
+            raise RunDirError(f"{where}.embeddings_shape must be [rows, dim] or null, got {shape!r}")
+        if dims[0] > fields["vocab_size"]:  # type: ignore[operator]
+            raise RunDirError(
+                f"{where}.embeddings_shape has {dims[0]} rows but vocab_size is {fields['vocab_size']}"
+            )
+    return DataInfo(**fields)
+
+
+RAW_TEXT_FORMAT = "rssn-json"  # mhch.data.readers.raw_json.FORMAT_RAW: always text, never token ids
+
+
+def _is_raw_text(config: RunConfig, meta: dict[str, Any]) -> bool:
+    """Whether the run was trained on raw text (and so needs its vocabulary to tokenise). Runs
+    record it in meta.json; older runs tell by their text options or their data's format."""
+    recorded = meta.get("raw_text")
+    if isinstance(recorded, bool):
+        return recorded
+    return bool(config.text) or meta.get("data_format") == RAW_TEXT_FORMAT
+
+
+def _weight_shapes(path: Path) -> dict[str, list[int]]:
+    """Tensor names and shapes from the safetensors header, without reading any tensor
+    (safe_open also checks that the header covers the file exactly)."""
+    if not path.exists():
+        raise RunDirError(f"{path}: no selected weights yet (the run has not finished an epoch)")
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return {name: list(handle.get_slice(name).get_shape()) for name in handle.keys()}  # noqa: SIM118
+    except Exception as err:  # safetensors raises its own error types for corrupt headers
+        raise RunDirError(f"{path}: cannot read weights ({err})") from None
+
+
+def _check_weights_fit(checked: CheckedRun, path: Path) -> None:
+    """Build the model on the meta device (shapes only, no memory) and compare every
+    parameter and buffer with the weights file's header."""
+    config = checked.config
+    found = _weight_shapes(path)
+    try:
+        with torch.device("meta"):
+            model, _ = build_model(config.model, config.model_params, checked.data_info)
+    except KeyError as err:  # unknown model name from the registry
+        raise RunDirError(f"{checked.run_dir / CONFIG}: {err.args[0]}") from None
+    except (ValueError, TypeError, ValidationError) as err:
+        raise RunDirError(f"{checked.run_dir}: cannot build model {config.model!r}: {err}") from None
+    expected = {name: list(t.shape) for name, t in model.state_dict().items()}
+    missing = sorted(set(expected) - set(found))
+    unexpected = sorted(set(found) - set(expected))
+    if missing or unexpected:
+        raise RunDirError(
+            f"{path}: weights do not fit model {config.model!r} "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
+    wrong = [name for name in expected if expected[name] != found[name]]
+    if wrong:
+        vocab_size = checked.data_info.vocab_size
+        details = "; ".join(f"{n}: {found[n]} in the file, {expected[n]} expected" for n in wrong[:3])
+        raise RunDirError(
+            f"{path}: weights do not fit model {config.model!r} as {checked.run_dir / CONFIG} and "
+            f"{checked.run_dir / META} describe it (data_info.vocab_size {vocab_size}): {details}"
+        )
+
+
+def check_run_dir(run_dir: Path) -> CheckedRun:
+    """Check config, meta, vocabulary and weights of a run directory against each other,
+    reading only JSON and the weights' header: a wrong vocab_size, a missing vocab.json of a
+    raw-text run or weights of another model are refused here, before a model is built."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunDirError(f"{run_dir}: no such run directory")
     try:
         config = read_config(run_dir)
         meta = read_json(run_dir / META, "run metadata")
-        if not isinstance(meta, dict) or "data_info" not in meta:
-            raise RunDirError(f"{run_dir / META}: no data_info recorded; was this written by mhch train?")
-        data_info = data_info_from_dict(meta["data_info"])
-        model, model_config = build_model(config.model, config.model_params, data_info)
-        weights_path = run_dir / BEST_WEIGHTS
-        if not weights_path.exists():
-            raise RunDirError(f"{weights_path}: no selected weights yet (the run has not finished an epoch)")
+    except RunDirError:
+        raise
+    except ValueError as err:
+        raise RunDirError(str(err)) from None
+    if not isinstance(meta, dict) or "data_info" not in meta:
+        raise RunDirError(f"{run_dir / META}: no data_info recorded; was this written by mhch train?")
+    data_info = _check_data_info(meta["data_info"], run_dir / META)
+    raw_text = _is_raw_text(config, meta)
+    vocab_path = run_dir / VOCAB
+    vocab = None
+    if vocab_path.exists():
+        try:
+            vocab = load_vocab(vocab_path)
+        except ValueError as err:
+            raise RunDirError(str(err)) from None
+        if len(vocab) > data_info.vocab_size:
+            raise RunDirError(
+                f"{vocab_path}: {len(vocab)} tokens, more than the model's "
+                f"data_info.vocab_size {data_info.vocab_size} in {run_dir / META}"
+            )
+    elif raw_text:
+        raise RunDirError(
+            f"{vocab_path}: missing, but the run was trained on raw text: without its vocabulary "
+            "text cannot be tokenised as in training; restore vocab.json or train the run again"
+        )
+    checked = CheckedRun(run_dir, config, meta, data_info, vocab, raw_text)
+    _check_weights_fit(checked, run_dir / BEST_WEIGHTS)
+    return checked
+
+
+def load_run(run_dir: Path) -> LoadedRun:
+    """Rebuild the model of a run directory with its selected (best) weights, in eval mode,
+    after :func:`check_run_dir` found its files consistent."""
+    checked = check_run_dir(run_dir)
+    run_dir, config = checked.run_dir, checked.config
+    weights_path = run_dir / BEST_WEIGHTS
+    try:
+        model, model_config = build_model(config.model, config.model_params, checked.data_info)
         state = load_weights(weights_path)
         try:
             missing, unexpected = model.load_state_dict(state, strict=False)
@@ -166,7 +358,6 @@ def load_run(run_dir: Path) -> LoadedRun:
                 f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})"
             )
         model.eval()
-        vocab = load_vocab(run_dir / VOCAB) if (run_dir / VOCAB).exists() else None
         threshold = read_threshold(run_dir, config.threshold)
         metrics = read_json(run_dir / METRICS, "test metrics") if is_complete(run_dir) else None
     except KeyError as err:  # unknown model name from the registry
@@ -177,10 +368,10 @@ def load_run(run_dir: Path) -> LoadedRun:
         config=config,
         model=model,
         model_config=model_config,
-        data_info=data_info,
-        vocab=vocab,
+        data_info=checked.data_info,
+        vocab=checked.vocab,
         threshold=threshold,
-        meta=meta,
+        meta=checked.meta,
         truncation=truncation,
         metrics=metrics,
     )

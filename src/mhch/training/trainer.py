@@ -32,7 +32,7 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
-from mhch.atomic import append_json_line, write_json_atomic, write_lines_atomic
+from mhch.atomic import append_json_line, remove_stale_temp_files, write_json_atomic, write_lines_atomic
 from mhch.catalog import ModelConfig, build_model
 from mhch.data.batching import Truncation, iterate_batches
 from mhch.data.schema import Dialogue
@@ -54,12 +54,14 @@ from mhch.training.rundir import (
     CHECKPOINT,
     CONFIG,
     EPOCHS,
+    LOCK,
     META,
     METRICS,
     VOCAB,
     RunDirError,
     code_version,
     is_complete,
+    run_lock,
 )
 from mhch.training.selection import Selection, selection_value
 
@@ -119,6 +121,24 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
     )
 
 
+def _check_saved_identity(run_dir: Path, config: RunConfig) -> None:
+    """meta.json and metrics.json must belong to the config.json beside them: a complete run
+    directory without its config, or whose meta names another seed or model, is not this run."""
+    meta_path = run_dir / META
+    if is_complete(run_dir) and not (run_dir / CONFIG).exists():
+        raise RunConfigMismatch(f"{run_dir}: has test metrics but no {CONFIG}; refusing to call it complete")
+    if not meta_path.exists():
+        return
+    meta = read_json(meta_path, "run metadata")
+    for key, wanted in (("seed", config.seed), ("model", config.model)):
+        saved = meta.get(key) if isinstance(meta, dict) else None
+        if saved != wanted:
+            raise RunConfigMismatch(
+                f"{meta_path} says {key} {saved!r} but the run requested {key} {wanted!r}; "
+                "refusing to resume it: choose another --out directory or delete this one"
+            )
+
+
 def _meta(
     config: RunConfig,
     data: PreparedData,
@@ -147,6 +167,7 @@ def _meta(
         "selection_metric": selection_metric,
         "truncation": [truncation.max_utterances, truncation.max_tokens],
         "dami_shuffle_bug": config.dami_shuffle_bug,
+        "raw_text": data.vocab is not None,  # serving such a run needs its vocab.json
         "code_version": code_version(),
         "torch_version": torch.__version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -250,6 +271,11 @@ def _resume(run: _Run) -> None:
             (run_dir / stale).unlink(missing_ok=True)
         return
     state = load_checkpoint(run_dir / CHECKPOINT)
+    if state.get("config", _config_dict(run.config)) != _config_dict(run.config):
+        raise RunConfigMismatch(
+            f"{run_dir / CHECKPOINT} was written by a run with another config; "
+            "refusing to resume it: choose another --out directory or delete this one"
+        )
     run.model.load_state_dict(state["model"])
     run.optimizer.load_state_dict(state["optimizer"])
     set_rng_state(state["rng"])
@@ -448,14 +474,37 @@ def _finish(run: _Run) -> dict[str, float]:
 
 
 def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dict[str, float]:
-    """Train (or resume, or return at once if run_dir/metrics.json exists) and return test metrics."""
+    """Train (or resume, or return at once if run_dir/metrics.json exists) and return test metrics.
+
+    The whole run holds the directory's writer lock (:func:`mhch.training.rundir.run_lock`): a
+    second process on the same directory fails at once instead of mixing its epochs in."""
     run_dir = Path(run_dir)
     config = config.resolved()
-    check_saved_config(run_dir, config)
-    if is_complete(run_dir):
-        return read_json(run_dir / METRICS, "test metrics")
-    device = torch.device(config.device)
-    with _deterministic(device):
-        run = _open_run(config, run_dir, device)
-        _run_epochs(run, progress)
-        return _finish(run)
+    created = not run_dir.exists()
+    try:
+        with run_lock(run_dir):
+            remove_stale_temp_files(run_dir)  # what writes killed mid-way left; safe under the lock
+            check_saved_config(run_dir, config)
+            _check_saved_identity(run_dir, config)
+            if is_complete(run_dir):
+                return read_json(run_dir / METRICS, "test metrics")
+            device = torch.device(config.device)
+            with _deterministic(device):
+                run = _open_run(config, run_dir, device)
+                _run_epochs(run, progress)
+                return _finish(run)
+    except BaseException:
+        if created:
+            _remove_if_empty(run_dir)
+        raise
+
+
+def _remove_if_empty(run_dir: Path) -> None:
+    """Take back a directory this run created when it failed before writing anything (a
+    typo in --data must not leave run directories behind). Only the lock file may be in it."""
+    try:
+        if {p.name for p in run_dir.iterdir()} <= {LOCK}:
+            (run_dir / LOCK).unlink(missing_ok=True)
+            run_dir.rmdir()
+    except OSError:
+        pass  # another run started in it meanwhile: it is that run's now
