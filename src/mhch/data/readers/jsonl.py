@@ -9,6 +9,7 @@ dialogues equal (``==``) to the ones written.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Iterator
 from enum import Enum
 from pathlib import Path
@@ -18,7 +19,18 @@ import numpy as np
 
 from mhch.atomic import atomic_path
 from mhch.data.readers import DatasetError
-from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
+from mhch.data.schema import (
+    FEATURE_POS,
+    FEATURE_RAW_LENGTH,
+    FEATURE_SENTIMENT_SCORE,
+    FEATURE_TERM_FREQUENCY,
+    Dialogue,
+    Handoff,
+    Role,
+    Satisfaction,
+    Sentiment,
+    Utterance,
+)
 
 FORMAT_VERSION = 1
 FORMAT_KEY = "mhch"
@@ -66,6 +78,40 @@ def _role(value: Any, where: str) -> Role:
         raise DatasetError(f"{where}: role must be 'customer' or 'agent', got {value!r}") from None
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _check_features(features: dict[str, Any], token_ids: list[int] | None, at: str) -> None:
+    """The features models read must hold what the batcher puts into tensors: a value of the
+    wrong type fails here naming the record, not inside a batch (or, worse, is skipped)."""
+    per_token = {FEATURE_TERM_FREQUENCY: (_is_number, "finite numbers"), FEATURE_POS: (_is_count, "tag ids")}
+    for name, (valid, what) in per_token.items():
+        if name not in features:
+            continue
+        value = features[name]
+        if not isinstance(value, list) or not all(valid(v) for v in value):
+            raise DatasetError(f"{at}: features.{name} must be a list of {what}, got {value!r:.80}")
+        if token_ids is not None and len(value) != len(token_ids):
+            raise DatasetError(
+                f"{at}: features.{name} has {len(value)} entries for {len(token_ids)} token ids"
+            )
+    score = features.get(FEATURE_SENTIMENT_SCORE)
+    if FEATURE_SENTIMENT_SCORE in features and not _is_number(score):
+        raise DatasetError(
+            f"{at}: features.{FEATURE_SENTIMENT_SCORE} must be a finite number, got {score!r:.80}"
+        )
+    length = features.get(FEATURE_RAW_LENGTH)
+    if FEATURE_RAW_LENGTH in features and not _is_count(length):
+        raise DatasetError(
+            f"{at}: features.{FEATURE_RAW_LENGTH} must be a non-negative integer, got {length!r:.80}"
+        )
+
+
 def record_to_dialogue(record: dict, where: str) -> Dialogue:
     """Parse one record; ``where`` ("file:line") prefixes every error message."""
     if not isinstance(record, dict):
@@ -95,6 +141,7 @@ def record_to_dialogue(record: dict, where: str) -> Dialogue:
         features = u.get("features", {})
         if not isinstance(features, dict):
             raise DatasetError(f"{at}: features must be an object")
+        _check_features(features, token_ids, at)
         utterances.append(
             Utterance(
                 role=_role(u.get("role"), at),
