@@ -2,26 +2,35 @@
 
 Each file is streamed to a temp file beside its target (:func:`mhch.atomic.atomic_path`),
 checked against its sha256 (or, where none is known, its git blob id) and only then renamed
-into place, so a failed or corrupted download never leaves a file that looks real.
+into place, so a failed or corrupted download never leaves a file that looks real. SIGTERM
+during a download removes the temp file too (:func:`_sigterm_unwinds`), and what a SIGKILL
+left is removed by the next download of that file, under the folder's download lock.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import signal
+import threading
 import urllib.error
 import urllib.request
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 
-from mhch.atomic import atomic_path
+from filelock import FileLock, Timeout
+
+from mhch.atomic import TEMP_SUFFIX, atomic_path
 from mhch.data.registry import DataFile, get_spec, resolve_data_dir
 
 DEFAULT_BASE_URL = "https://raw.githubusercontent.com"
 BASE_URL_ENV = "MHCH_DOWNLOAD_BASE_URL"
 CHUNK = 1 << 20
 TIMEOUT_S = 60
+DOWNLOAD_LOCK = ".mhch-download.lock"  # in each folder a download writes into
 
 # Outcomes of one file.
 PRESENT = "present"  # already there with the right checksum
@@ -79,8 +88,61 @@ def _fetch(url: str, part: Path) -> None:
             out.write(block)
 
 
+@contextmanager
+def _sigterm_unwinds() -> Iterator[None]:
+    """While downloading, SIGTERM raises SystemExit instead of ending the process on the spot,
+    so the temp file's cleanup runs. Only from the main thread, and only where nobody installed
+    a SIGTERM handler of their own."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+
+    def terminate(signum: int, frame: FrameType | None) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """One download at a time per folder: the stale temp files of a killed download can then be
+    told from those of a running one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(folder / DOWNLOAD_LOCK, timeout=0, thread_local=False, is_singleton=False)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ValueError(f"another mhch download is writing into {folder}; wait for it to finish") from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def _remove_stale_parts(target: Path) -> None:
+    """Temp files of ``target`` that a killed download left (call with the folder locked)."""
+    for stale in target.parent.glob(f".{target.name}.*{TEMP_SUFFIX}"):
+        stale.unlink(missing_ok=True)
+
+
 def download_file(file: DataFile, data_dir: Path, base_url: str) -> FileResult:
     target = data_dir / file.path
+    try:
+        with _folder_lock(target.parent), _sigterm_unwinds():
+            _remove_stale_parts(target)
+            return _download_locked(file, target, base_url)
+    except ValueError as err:
+        return FileResult(file.path, FAILED, str(err))
+
+
+def _download_locked(file: DataFile, target: Path, base_url: str) -> FileResult:
     if target.is_file() and checksum_problem(file, target) is None:
         return FileResult(file.path, PRESENT)
     if not file.served:
