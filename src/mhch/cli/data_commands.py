@@ -140,6 +140,8 @@ def export(
     """Write a dataset (or one part) as mhch JSON Lines."""
 
     def run() -> int:
+        if out.is_dir():
+            raise ValueError(f"--out {out} is a directory; give a file path")
         dataset = load_dataset(name, data_dir)
         if part is not None and part not in dataset.parts:
             raise ValueError(f"dataset {name!r} has no part {part!r} (parts: {', '.join(dataset.parts)})")

@@ -35,7 +35,7 @@ def _check_threshold(threshold: float | None) -> None:
 def serve(
     run: Path = typer.Argument(..., help="Run directory of a causal model (written by `mhch train`)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on."),
-    port: int = typer.Option(8000, "--port", help="TCP port."),
+    port: int = typer.Option(8000, "--port", min=1, max=65535, help="TCP port (1-65535)."),
     threshold: float | None = typer.Option(None, "--threshold", help="Override the run's threshold."),
     max_conversations: int = typer.Option(10000, "--max-conversations", help="Live conversations kept."),
     idle_seconds: float = typer.Option(3600.0, "--idle-seconds", help="Drop a conversation idle this long."),
@@ -87,6 +87,8 @@ def predict(
 
     target = out if out is not None else input_file.with_name(f"{input_file.stem}.predictions.jsonl")
     try:
+        if target.is_dir():
+            raise ValueError(f"--out {target} is a directory; give a file path")
         _check_threshold(threshold)
         if batch_size < 1:
             raise ValueError(f"--batch-size must be >= 1, got {batch_size}")

@@ -77,6 +77,34 @@ def parse_params(items: list[str] | None) -> dict[str, Any]:
     return params
 
 
+def check_device(name: str) -> None:
+    """Refuse a --device torch cannot parse or this machine does not have, before any work
+    (torch would raise deep inside the first .to(device))."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device {name!r} is not a torch device (e.g. cpu, cuda, cuda:1, mps)") from None
+    if device.type == "meta":
+        raise ValueError("--device meta holds no data; train on cpu or an accelerator")
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ValueError(f"--device {name!r}: no CUDA device is available here")
+        if device.index is not None and device.index >= count:
+            raise ValueError(f"--device {name!r}: only {count} CUDA device(s) here (cuda:0..{count - 1})")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"--device {name!r}: MPS is not available here")
+
+
+def check_out_file(path: Path, option: str) -> None:
+    """An output file option must not name a directory (the atomic rename would fail with a
+    message about its temp file)."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path} is a directory; give a file path")
+
+
 def default_out_dir(model: str, data: str, fold: int, seed: int) -> Path:
     return Path("runs") / f"{model}-{Path(data).stem}-fold{fold}-seed{seed}"
 
@@ -142,6 +170,7 @@ def train(
     from mhch.training.trainer import train_run
 
     try:
+        check_device(device)
         config = RunConfig(
             model=model,
             model_params=parse_params(param),
@@ -190,6 +219,8 @@ def evaluate_command(
     from mhch.training.rundir import load_run
 
     try:
+        if predictions is not None:
+            check_out_file(predictions, "--predictions")
         loaded = load_run(run)
         cut = loaded.threshold if threshold is None else threshold
         if not 0.0 <= cut <= 1.0:

@@ -88,6 +88,8 @@ def run_lock(run_dir: Path) -> Iterator[None]:
     process fails at once (no waiting: it would only redo what the first one is doing). The
     lock is an OS file lock, so a killed holder releases it; the file itself stays."""
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"{run_dir} is a file, not a run directory")
     run_dir.mkdir(parents=True, exist_ok=True)
     # thread_local=False and is_singleton=False: every call takes its own OS-level lock, so a
     # second train_run in this very process is refused like one in another process.
