@@ -109,3 +109,30 @@ def test_numpy_feature_values_are_written_as_plain_numbers(tmp_path: Path) -> No
     write_jsonl([d], tmp_path / "n.jsonl")
     (back,) = read_jsonl(tmp_path / "n.jsonl")
     assert back.utterances[0].features == {"tf": [0.5], "n": 3}
+
+
+@pytest.mark.parametrize(
+    ("feature", "value", "message"),
+    [
+        ("sentiment_score", "high", "features.sentiment_score must be a finite number, got 'high'"),
+        ("sentiment_score", float("nan"), "features.sentiment_score must be a finite number"),
+        ("sentiment_score", True, "features.sentiment_score must be a finite number"),
+        ("tf", "x", "features.tf must be a list of finite numbers, got 'x'"),
+        ("tf", [0.5, "x"], "features.tf must be a list of finite numbers"),
+        ("tf", [0.5], "features.tf has 1 entries for 2 token ids"),
+        ("pos", [1, -1], "features.pos must be a list of tag ids"),
+        ("raw_length", 2.5, "features.raw_length must be a non-negative integer"),
+    ],
+)
+def test_feature_values_are_checked_naming_file_line_and_field(
+    tmp_path: Path, feature: str, value: object, message: str
+) -> None:
+    # One bad value on one utterance is an error: it used to fail inside the batcher without
+    # a file or line (sentiment_score "high"), or switch the feature off unnoticed (tf "x").
+    good = json.dumps(dialogue_to_record(_dialogues()[1]), ensure_ascii=False)
+    bad = dialogue_to_record(_dialogues()[0])
+    bad["utterances"][0]["features"][feature] = value
+    path = tmp_path / "bad.jsonl"
+    path.write_text(good + "\n" + json.dumps(bad) + "\n", encoding="utf-8")
+    with pytest.raises(DatasetError, match=rf"bad\.jsonl:2: utterance 0: {message}"):
+        read_jsonl(path)
