@@ -123,3 +123,67 @@ def test_cli_errors_are_one_clear_line(tiny_jsonl: Path, tmp_path: Path) -> None
         assert result.exit_code == 2, (args, result.output)
         assert needle in result.output and "Traceback" not in result.output, result.output
     assert not (tmp_path / "x").exists()
+
+
+LONG_EPOCHS = 5000  # far longer than a second process takes to start: it is killed, never finishes
+
+
+def _long_args(data: Path, out: Path, seed: int) -> list[str]:
+    return [
+        "train", "--model", "logreg", "--data", str(data), "--epochs", str(LONG_EPOCHS), "--batch-size", "8",
+        "--lr", "0.5", "--seed", str(seed), "--out", str(out), "--no-progress",
+    ]  # fmt: skip
+
+
+def _wait_for_epoch(proc: subprocess.Popen, run_dir: Path) -> None:
+    deadline = time.monotonic() + 120
+    while _lines(run_dir / "epochs.jsonl") < 1:
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.monotonic() < deadline, "no epoch finished in time"
+        time.sleep(0.01)
+
+
+def _epochs(run_dir: Path) -> list[int]:
+    return [json.loads(line)["epoch"] for line in (run_dir / "epochs.jsonl").read_text().splitlines()]
+
+
+def _kill(*procs: subprocess.Popen) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        if proc.stdout is not None and not proc.stdout.closed:
+            proc.communicate()
+
+
+def test_one_writer_per_run_directory(tiny_jsonl: Path, tmp_path: Path) -> None:
+    """Seeds 0 and 1 started together into one --out: one trains, the other is refused at once
+    (they used to leave config/meta of one seed beside metrics and weights of the other). The
+    same command started again while the first runs is refused too (it used to write every
+    epoch a second time into epochs.jsonl)."""
+    run_dir = tmp_path / "run"
+    procs = {seed: _cli(_long_args(tiny_jsonl, run_dir, seed), tmp_path) for seed in (0, 1)}
+    try:
+        deadline = time.monotonic() + 60
+        while all(p.poll() is None for p in procs.values()):
+            assert time.monotonic() < deadline, "both trainings ran into the same directory"
+            time.sleep(0.02)
+        (loser,) = [seed for seed, p in procs.items() if p.poll() is not None]
+        winner = 1 - loser
+        output = procs[loser].communicate()[0]
+        assert procs[loser].returncode == 2, output
+        assert "being written by another mhch run" in output and "Traceback" not in output
+        _wait_for_epoch(procs[winner], run_dir)
+        # The winner's very command again (in this process: the lock is the OS's, not Python's).
+        twice = CliRunner().invoke(app, _long_args(tiny_jsonl, run_dir, winner))
+        assert twice.exit_code == 2 and "being written by another mhch run" in twice.output
+        assert procs[winner].poll() is None  # and the first one trains on, undisturbed
+    finally:
+        _kill(*procs.values())
+    epochs = _epochs(run_dir)
+    assert epochs == list(range(1, len(epochs) + 1))  # every epoch once
+    config = json.loads((run_dir / "config.json").read_text())
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert config["seed"] == meta["seed"] == winner
+    # The loser's command, run again later, is told the directory holds another run.
+    again = CliRunner().invoke(app, _long_args(tiny_jsonl, run_dir, loser))
+    assert again.exit_code == 2 and "different config" in again.output and "seed" in again.output
