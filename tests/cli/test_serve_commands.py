@@ -98,3 +98,12 @@ def test_serve_command_wires_options_into_the_app(
         assert info["max_conversations"] == 7 and info["max_utterances"] == 30  # DAMI's 30 slots
         r = client.post("/conversations/c/utterances", json={"role": "customer", "text": "我要转人工"})
         assert r.status_code == 200 and r.json()["threshold"] == 0.25
+
+
+def test_threshold_command_waits_for_no_training(dami_causal_dir: Path) -> None:
+    from mhch.training.rundir import run_lock
+
+    with run_lock(dami_causal_dir):  # as a training writing this run holds it
+        result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "f1"])
+    assert result.exit_code == 2 and "being written by another mhch run" in result.output
+    assert not (dami_causal_dir / THRESHOLD).exists()

@@ -109,11 +109,14 @@ def threshold_command(
 ) -> None:
     """Choose the decision threshold on validation data and record it in RUN/threshold.json."""
     from mhch.serving.threshold import calibrate_run, parse_target
-    from mhch.training.rundir import THRESHOLD
+    from mhch.training.rundir import THRESHOLD, RunDirError, run_lock
 
     try:
         name, value = parse_target(target)
-        choice = calibrate_run(run, name, value, data_dir=data_dir)
+        if not run.is_dir():
+            raise RunDirError(f"{run}: no such run directory")
+        with run_lock(run):  # it writes RUN/threshold.json: not while a training writes the run
+            choice = calibrate_run(run, name, value, data_dir=data_dir)
     except LIBRARY_ERRORS as err:
         raise _fail(err) from None
     m = choice.metrics
