@@ -481,8 +481,8 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
     run_dir = Path(run_dir)
     config = config.resolved()
     created = not run_dir.exists()
-    try:
-        with run_lock(run_dir):
+    with run_lock(run_dir):
+        try:
             remove_stale_temp_files(run_dir)  # what writes killed mid-way left; safe under the lock
             check_saved_config(run_dir, config)
             _check_saved_identity(run_dir, config)
@@ -493,10 +493,10 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
                 run = _open_run(config, run_dir, device)
                 _run_epochs(run, progress)
                 return _finish(run)
-    except BaseException:
-        if created:
-            _remove_if_empty(run_dir)
-        raise
+        except BaseException:
+            if created:
+                _remove_if_empty(run_dir)  # still holding the lock: nobody else is in it
+            raise
 
 
 def _remove_if_empty(run_dir: Path) -> None:
@@ -507,4 +507,4 @@ def _remove_if_empty(run_dir: Path) -> None:
             (run_dir / LOCK).unlink(missing_ok=True)
             run_dir.rmdir()
     except OSError:
-        pass  # another run started in it meanwhile: it is that run's now
+        pass  # not removable here (e.g. an open file cannot be unlinked on Windows): leave it
