@@ -142,6 +142,10 @@ def test_absurd_vocab_size_is_refused_before_allocating(token_run: Path, tmp_pat
         ),
         (lambda m: m["data_info"].update(vocab_size=-3), r"data_info\.vocab_size must be a positive integer"),
         (
+            lambda m: m["data_info"].update(vocab_size=1e300),
+            r"data_info\.vocab_size must be a positive integer",
+        ),
+        (
             lambda m: m["data_info"].update(vocab_size=5),
             r"token_weights\.weight: \[22, 1\] in the file, \[5, 1\]",
         ),

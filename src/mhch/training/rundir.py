@@ -198,6 +198,7 @@ class CheckedRun:
 
 
 _DATA_INFO_INTS = ("vocab_size", "pos_vocab_size")
+_MAX_DIM = 2**63 - 1  # a tensor dimension is an int64; anything larger cannot even be described
 _DATA_INFO_FLAGS = (
     "has_term_frequency",
     "has_pos",
@@ -227,7 +228,7 @@ def _check_data_info(raw: Any, path: Path) -> DataInfo:
         if name not in raw and name != "vocab_size":
             continue
         value = _whole_number(raw.get(name))
-        if value is None or value < 1:
+        if value is None or not 1 <= value <= _MAX_DIM:
             raise RunDirError(f"{where}.{name} must be a positive integer, got {raw.get(name)!r}")
         fields[name] = value
     for name in _DATA_INFO_FLAGS:
@@ -238,7 +239,7 @@ def _check_data_info(raw: Any, path: Path) -> DataInfo:
     shape = raw.get("embeddings_shape")
     if shape is not None:
         dims = [_whole_number(d) for d in shape] if isinstance(shape, list) else []
-        if len(dims) != 2 or any(d is None or d < 1 for d in dims):
+        if len(dims) != 2 or any(d is None or not 1 <= d <= _MAX_DIM for d in dims):
             raise RunDirError(f"{where}.embeddings_shape must be [rows, dim] or null, got {shape!r}")
         if dims[0] > fields["vocab_size"]:  # type: ignore[operator]
             raise RunDirError(
@@ -281,7 +282,7 @@ def _check_weights_fit(checked: CheckedRun, path: Path) -> None:
             model, _ = build_model(config.model, config.model_params, checked.data_info)
     except KeyError as err:  # unknown model name from the registry
         raise RunDirError(f"{checked.run_dir / CONFIG}: {err.args[0]}") from None
-    except (ValueError, TypeError, ValidationError) as err:
+    except (ValueError, TypeError, RuntimeError, ValidationError) as err:
         raise RunDirError(f"{checked.run_dir}: cannot build model {config.model!r}: {err}") from None
     expected = {name: list(t.shape) for name, t in model.state_dict().items()}
     missing = sorted(set(expected) - set(found))
