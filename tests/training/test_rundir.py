@@ -220,10 +220,10 @@ def test_a_checkpoint_of_another_config_is_not_resumed(tiny_jsonl: Path, tmp_pat
 
 
 def test_a_failed_start_leaves_no_directory_behind(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
+    run_dir = tmp_path / "runs" / "run"
     with pytest.raises(FileNotFoundError, match="not found"):
         train_run(_token_config(tmp_path / "missing.jsonl"), run_dir, progress=False)
-    assert not run_dir.exists()
+    assert list(tmp_path.iterdir()) == []  # neither runs/run nor runs/
 
 
 # --- failure 10: temp files of killed writes ---------------------------------------------

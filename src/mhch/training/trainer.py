@@ -480,7 +480,7 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
     second process on the same directory fails at once instead of mixing its epochs in."""
     run_dir = Path(run_dir)
     config = config.resolved()
-    created = not run_dir.exists()
+    created = _topmost_missing(run_dir)
     with run_lock(run_dir):
         try:
             remove_stale_temp_files(run_dir)  # what writes killed mid-way left; safe under the lock
@@ -494,17 +494,32 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
                 _run_epochs(run, progress)
                 return _finish(run)
         except BaseException:
-            if created:
-                _remove_if_empty(run_dir)  # still holding the lock: nobody else is in it
+            if created is not None:
+                _remove_if_empty(run_dir, created)  # still holding the lock: nobody else is in it
             raise
 
 
-def _remove_if_empty(run_dir: Path) -> None:
-    """Take back a directory this run created when it failed before writing anything (a
-    typo in --data must not leave run directories behind). Only the lock file may be in it."""
+def _topmost_missing(run_dir: Path) -> Path | None:
+    """The outermost folder of ``run_dir`` that does not exist yet (run_lock creates it)."""
+    missing = None
+    for folder in (run_dir, *run_dir.parents):
+        if folder.exists():
+            break
+        missing = folder
+    return missing
+
+
+def _remove_if_empty(run_dir: Path, created: Path) -> None:
+    """Take back the folders this run created when it failed before writing anything (a typo
+    in --data must not leave run directories behind). Only the lock file may be in run_dir."""
     try:
         if {p.name for p in run_dir.iterdir()} <= {LOCK}:
             (run_dir / LOCK).unlink(missing_ok=True)
-            run_dir.rmdir()
+            folder = run_dir
+            while True:
+                folder.rmdir()
+                if folder == created:
+                    break
+                folder = folder.parent
     except OSError:
-        pass  # not removable here (e.g. an open file cannot be unlinked on Windows): leave it
+        pass  # not empty, or not removable here (an open file on Windows): leave it
