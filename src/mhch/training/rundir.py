@@ -241,7 +241,7 @@ def _check_data_info(raw: Any, path: Path) -> DataInfo:
         dims = [_whole_number(d) for d in shape] if isinstance(shape, list) else []
         if len(dims) != 2 or any(d is None or not 1 <= d <= _MAX_DIM for d in dims):
             raise RunDirError(f"{where}.embeddings_shape must be [rows, dim] or null, got {shape!r}")
-        if dims[0] > fields["vocab_size"]:  # type: ignore[operator]
+        if dims[0] > fields["vocab_size"]:
             raise RunDirError(
                 f"{where}.embeddings_shape has {dims[0]} rows but vocab_size is {fields['vocab_size']}"
             )
