@@ -2,14 +2,23 @@
 
 Endpoints: POST /conversations/{id}/utterances, GET and DELETE /conversations/{id},
 POST /score, GET /health, GET /model, and the OpenAPI schema at /openapi.json.
-Errors are JSON ``{"detail": "..."}``: 422 malformed request or input the model cannot
-take, 404 unknown conversation, 409 conversation full, 413 a size limit, 500 a model
-failure (the server keeps running). Endpoints are plain ``def`` functions, so FastAPI runs
-them in its threadpool; the predictor's lock serialises model calls.
+Errors are JSON ``{"detail": "..."}``: 422 malformed request (unparseable, invalid UTF-8,
+nested too deeply, out-of-range values), input the model cannot take, or a non-finite model
+output; 404 unknown conversation (saying whether it was evicted, expired or never seen); 409
+conversation full or not at the client's ``expected_index``; 413 a size or time limit; 500 an
+unexpected failure (the server keeps running). The limits are in :class:`ServiceLimits` and
+docs/serving.md ("Limits and failure behaviour").
+
+The body is read by :class:`_Guard` (plain ASGI, before FastAPI sees it), counting bytes as they
+arrive, so a body without Content-Length (chunked) is cut off at the limit too. Model endpoints
+are plain ``def`` functions run in FastAPI's threadpool; the predictor prepares input outside
+its model lock, and ``/health`` is ``async`` and never touches the model lock, so it answers
+even while every worker thread is busy.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -21,8 +30,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mhch.serving.decisions import UtteranceDecision
 from mhch.serving.errors import (
+    BudgetError,
+    ConversationGoneError,
     ConversationLimitError,
     InvalidUtteranceError,
+    ModelOutputError,
     NotServableError,
     UnknownConversationError,
 )
@@ -52,12 +64,21 @@ class ServiceLimits:
     max_text_chars: int = 2000
     max_token_ids: int = 2000
     max_score_utterances: int = 500  # per POST /score
-    max_body_bytes: int = 1_000_000
+    max_body_bytes: int = 1_000_000  # counted as the body arrives, with or without Content-Length
+    max_prepare_seconds: float = 2.0  # wall clock for tokenising/featurising one request's text
+    max_json_depth: int = 32  # the request schemas nest 5 deep
 
     def __post_init__(self) -> None:
         for name in ("max_text_chars", "max_token_ids", "max_score_utterances", "max_body_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if not 0 < self.max_prepare_seconds <= 600:
+            raise ValueError(f"max_prepare_seconds must be in (0, 600], got {self.max_prepare_seconds}")
+        if self.max_json_depth < 5:
+            raise ValueError(f"max_json_depth must be >= 5 (the schemas need it), got {self.max_json_depth}")
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
 
 
 class RequestTooLarge(Exception):
@@ -69,9 +90,132 @@ class RequestTooLarge(Exception):
 _STATUS = {
     UnknownConversationError: 404,
     ConversationLimitError: 409,
+    ConversationGoneError: 409,
     InvalidUtteranceError: 422,
     NotServableError: 422,
+    ModelOutputError: 422,
+    BudgetError: 413,
 }
+_PARSE_FAILED = "There was an error parsing the body"  # FastAPI's 400 text for an unreadable body
+
+
+def _json_depth(text: str, limit: int) -> int:
+    """Nesting depth of a JSON text, counting brackets outside strings; stops past ``limit``."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > limit:
+                    return deepest
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def _json_answer(status: int, detail: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    body = json.dumps({"detail": detail}).encode()
+    start = {
+        "type": "http.response.start",
+        "status": status,
+        "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+    }
+    return start, {"type": "http.response.body", "body": body}
+
+
+class _Guard:
+    """Plain ASGI middleware in front of the app: reads the request body itself, counting bytes
+    as they arrive, and answers 413 at ``max_body_bytes`` (a Content-Length over the limit is
+    refused before reading anything); answers 422 for a body that is not UTF-8 or nests deeper
+    than ``max_json_depth``; then replays the body to the app. It also turns any unexpected
+    failure into a JSON 500 (an exception handler on Exception would re-raise after answering,
+    and the server would drop the keep-alive connection)."""
+
+    def __init__(self, app: Any, limits: ServiceLimits) -> None:
+        self.app = app
+        self.limits = limits
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_tracked(message: dict[str, Any]) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        async def answer(status: int, detail: str) -> None:
+            for message in _json_answer(status, detail):
+                await send_tracked(message)
+
+        refusal = await self._read_body(scope, receive)
+        if isinstance(refusal, tuple):
+            await answer(*refusal)
+            return
+        body = refusal
+        replayed = False
+
+        async def replay() -> dict[str, Any]:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()  # after the body: wait for the disconnect, as the server would
+
+        try:
+            await self.app(scope, replay, send_tracked)
+        except Exception as err:
+            log.exception("request failed")
+            if not started:
+                await answer(500, f"internal error: {type(err).__name__}: {err}")
+
+    async def _read_body(self, scope: dict[str, Any], receive: Any) -> bytes | tuple[int, str]:
+        cap = self.limits.max_body_bytes
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and value.isdigit() and int(value) > cap:
+                return 413, f"request body of {int(value)} bytes; the limit is {cap}"
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return b"".join(chunks)
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > cap:
+                return 413, f"request body of more than {cap} bytes; the limit is {cap}"
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if not body:
+            return body
+        try:
+            text = body.decode("utf-8")
+        except UnicodeDecodeError as err:
+            return 422, f"invalid request: the body is not valid UTF-8 (byte {err.start}: {err.reason})"
+        depth = _json_depth(text, self.limits.max_json_depth)
+        if depth > self.limits.max_json_depth:
+            return 422, (
+                f"invalid request: the body nests deeper than {self.limits.max_json_depth} levels "
+                "(the request schemas need 5)"
+            )
+        return body
+
+
 _ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorOut} for code in (404, 409, 413, 422, 500)}
 
 
@@ -105,25 +249,6 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
                 f"{where}token_ids has {len(utterance.token_ids)} ids; the limit is {limits.max_token_ids}"
             )
 
-    @app.middleware("http")
-    async def guard(request: Request, call_next: Any) -> Any:
-        """Refuse oversized bodies before reading them, and turn any unexpected failure into
-        a JSON 500 answered here (an exception handler on Exception would re-raise after
-        answering, and the server would drop the keep-alive connection)."""
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > limits.max_body_bytes:
-            return JSONResponse(
-                status_code=413,
-                content={"detail": f"request body of {length} bytes; the limit is {limits.max_body_bytes}"},
-            )
-        try:
-            return await call_next(request)
-        except Exception as err:
-            log.exception("request failed")
-            return JSONResponse(
-                status_code=500, content={"detail": f"internal error: {type(err).__name__}: {err}"}
-            )
-
     @app.exception_handler(RequestValidationError)
     async def on_validation(_: Request, err: RequestValidationError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": _validation_message(err)})
@@ -134,6 +259,10 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
 
     @app.exception_handler(StarletteHTTPException)
     async def on_http(_: Request, err: StarletteHTTPException) -> JSONResponse:
+        if err.status_code == 400 and err.detail == _PARSE_FAILED:  # the docs promise 422 with a message
+            return JSONResponse(
+                status_code=422, content={"detail": "invalid request: the body is not valid JSON"}
+            )
         return JSONResponse(status_code=err.status_code, content={"detail": str(err.detail)})
 
     for error_class, status in _STATUS.items():
@@ -152,9 +281,20 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
     def add_utterance(body: UtteranceIn, conversation_id: ConversationId) -> UtteranceDecisionOut:
         check_size(body)
         decision = predictor.add_utterance(
-            conversation_id, body.role, text=body.text, token_ids=body.token_ids, features=body.features
+            conversation_id,
+            body.role,
+            text=body.text,
+            token_ids=body.token_ids,
+            features=body.features,
+            expected_index=body.expected_index,
+            budget_seconds=limits.max_prepare_seconds,
         )
-        return UtteranceDecisionOut(conversation_id=conversation_id, **decision.to_dict())
+        return UtteranceDecisionOut(
+            conversation_id=conversation_id,
+            restarted=decision.restarted,  # type: ignore[arg-type]
+            restart_detail=decision.restart_detail,
+            **decision.to_dict(),
+        )
 
     @app.get("/conversations/{conversation_id}", response_model=ConversationOut, responses=_ERRORS)
     def get_conversation(conversation_id: ConversationId) -> ConversationOut:
@@ -179,11 +319,14 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
             )
         for i, utterance in enumerate(body.utterances):
             check_size(utterance, f"utterances.{i}: ")
-        decisions = predictor.score_dialogue([u.model_dump() for u in body.utterances])
+        decisions = predictor.score_dialogue(
+            [u.model_dump(exclude={"expected_index"}) for u in body.utterances],
+            budget_seconds=limits.max_prepare_seconds,
+        )
         return ScoreOut(decisions=[_decision(d) for d in decisions])
 
     @app.get("/health", response_model=HealthOut)
-    def health() -> HealthOut:
+    async def health() -> HealthOut:  # async: on the event loop, never queued behind model work
         stats = predictor.stats
         return HealthOut(
             status="ok",
@@ -201,12 +344,8 @@ def create_app(predictor: HandoffPredictor, limits: ServiceLimits | None = None)
             **predictor.describe(),
             "run_dir": str(run.run_dir),
             "meta": run.meta,
-            "limits": {
-                "max_text_chars": limits.max_text_chars,
-                "max_token_ids": limits.max_token_ids,
-                "max_score_utterances": limits.max_score_utterances,
-                "max_body_bytes": limits.max_body_bytes,
-            },
+            "limits": limits.as_dict(),
         }
 
+    app.add_middleware(_Guard, limits=limits)
     return app

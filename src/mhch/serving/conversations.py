@@ -5,16 +5,23 @@ is dropped to make room) and a conversation idle for ``idle_seconds`` is dropped
 its entries in order of last activity, so both the LRU victim and the expired entries are at
 the front.
 
-The store has no lock of its own: :class:`mhch.serving.predictor.HandoffPredictor` holds its
-lock around every call, because a model step and the store update must happen as one step.
+It also remembers, in a second bounded record, which ids it dropped and why (evicted or
+expired), so that the next request for such an id can say what happened instead of silently
+starting again at index 0. Deleting a conversation forgets it entirely (the client asked).
+
+The store has its own small lock, held only for dictionary work, so that ``/health`` and
+lookups never wait on a model step. :class:`mhch.serving.predictor.HandoffPredictor` holds
+its model lock around lookup, model step and :meth:`ConversationStore.record`, so that two
+utterances of one conversation are stepped one after the other.
 """
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from mhch.serving.decisions import UtteranceDecision
 from mhch.serving.errors import UnknownConversationError
@@ -34,6 +41,14 @@ class LiveConversation:
     decisions: list[UtteranceDecision] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class DroppedConversation:
+    """What happened to a conversation the store no longer holds."""
+
+    reason: Literal["evicted", "expired"]
+    utterances: int  # how many it had when it was dropped
+
+
 @dataclass
 class PredictorStats:
     evicted: int = 0  # dropped to make room (LRU)
@@ -42,14 +57,34 @@ class PredictorStats:
 
 
 class ConversationStore:
-    """Conversation id -> :class:`LiveConversation`, with LRU eviction and idle expiry."""
+    """Conversation id -> :class:`LiveConversation`, with LRU eviction and idle expiry, and a
+    record of the last ``remember_dropped`` dropped ids (default: ``max_conversations``)."""
 
-    def __init__(self, max_conversations: int, idle_seconds: float, clock: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        max_conversations: int,
+        idle_seconds: float,
+        clock: Callable[[], float],
+        remember_dropped: int | None = None,
+    ) -> None:
         self.max_conversations = max_conversations
         self.idle_seconds = idle_seconds
+        self.remember_dropped = max_conversations if remember_dropped is None else remember_dropped
+        if self.remember_dropped < 0:
+            raise ValueError(f"remember_dropped must be >= 0, got {self.remember_dropped}")
         self.stats = PredictorStats()
         self._clock = clock
+        self._lock = threading.Lock()
         self._conversations: OrderedDict[str, LiveConversation] = OrderedDict()
+        self._dropped: OrderedDict[str, DroppedConversation] = OrderedDict()
+
+    def _forget(self, conversation_id: str, conversation: LiveConversation, reason: str) -> None:
+        if self.remember_dropped == 0:
+            return
+        self._dropped.pop(conversation_id, None)
+        self._dropped[conversation_id] = DroppedConversation(reason, len(conversation.decisions))  # type: ignore[arg-type]
+        while len(self._dropped) > self.remember_dropped:
+            self._dropped.popitem(last=False)
 
     def _expire(self) -> float:
         """Drop the conversations idle for ``idle_seconds``; returns the time it used."""
@@ -59,13 +94,20 @@ class ConversationStore:
             if now - oldest.last_seen < self.idle_seconds:
                 break
             del self._conversations[oldest_id]
+            self._forget(oldest_id, oldest, "expired")
             self.stats.expired += 1
         return now
 
-    def lookup(self, conversation_id: str) -> tuple[float, LiveConversation | None]:
-        """The time now and the live conversation (None for a new one), after expiry."""
-        now = self._expire()
-        return now, self._conversations.get(conversation_id)
+    def lookup(
+        self, conversation_id: str
+    ) -> tuple[float, LiveConversation | None, DroppedConversation | None]:
+        """The time now, the live conversation (None for a new one), and, for a new one, what
+        happened to an earlier conversation of that id (None if it was never seen or deleted)."""
+        with self._lock:
+            now = self._expire()
+            conversation = self._conversations.get(conversation_id)
+            dropped = None if conversation is not None else self._dropped.get(conversation_id)
+            return now, conversation, dropped
 
     def record(
         self,
@@ -77,32 +119,64 @@ class ConversationStore:
     ) -> None:
         """Store the state and decision after one streamed utterance; ``conversation`` is what
         :meth:`lookup` returned (None: create it, evicting the least recently active if full)."""
-        if conversation is None:
-            while len(self._conversations) >= self.max_conversations:
-                self._conversations.popitem(last=False)
-                self.stats.evicted += 1
-            conversation = LiveConversation(state=state, last_seen=now)
-            self._conversations[conversation_id] = conversation
-        conversation.state = state
-        conversation.last_seen = now
-        conversation.decisions.append(decision)
-        self._conversations.move_to_end(conversation_id)
-        self.stats.utterances += 1
+        with self._lock:
+            if self._conversations.get(conversation_id) is not conversation or conversation is None:
+                # New, or dropped by a concurrent expiry while its step ran: (re)insert it.
+                while len(self._conversations) >= self.max_conversations:
+                    victim_id, victim = self._conversations.popitem(last=False)
+                    self._forget(victim_id, victim, "evicted")
+                    self.stats.evicted += 1
+                if conversation is None:
+                    conversation = LiveConversation(state=state, last_seen=now)
+                self._conversations[conversation_id] = conversation
+                self._dropped.pop(conversation_id, None)
+            conversation.state = state
+            conversation.last_seen = now
+            conversation.decisions.append(decision)
+            self._conversations.move_to_end(conversation_id)
+            self.stats.utterances += 1
 
-    def snapshot(self, conversation_id: str) -> ConversationSnapshot:
-        now = self._expire()
-        conversation = self._conversations.get(conversation_id)
-        if conversation is None:
-            raise UnknownConversationError(f"no conversation {conversation_id!r} (never seen, or expired)")
-        return ConversationSnapshot(
-            conversation_id, list(conversation.decisions), now - conversation.last_seen
+    def _unknown(self, conversation_id: str) -> UnknownConversationError:
+        dropped = self._dropped.get(conversation_id)
+        if dropped is None:
+            return UnknownConversationError(
+                f"no conversation {conversation_id!r}: never seen since the server started, deleted, "
+                f"or dropped before the last {self.remember_dropped} dropped conversations it remembers"
+            )
+        return UnknownConversationError(
+            f"no conversation {conversation_id!r}: {describe_drop(self, dropped)}"
         )
 
+    def snapshot(self, conversation_id: str) -> ConversationSnapshot:
+        with self._lock:
+            now = self._expire()
+            conversation = self._conversations.get(conversation_id)
+            if conversation is None:
+                raise self._unknown(conversation_id)
+            return ConversationSnapshot(
+                conversation_id, list(conversation.decisions), now - conversation.last_seen
+            )
+
     def delete(self, conversation_id: str) -> None:
-        self._expire()
-        if self._conversations.pop(conversation_id, None) is None:
-            raise UnknownConversationError(f"no conversation {conversation_id!r} (never seen, or expired)")
+        with self._lock:
+            self._expire()
+            if self._conversations.pop(conversation_id, None) is None:
+                error = self._unknown(conversation_id)
+                self._dropped.pop(conversation_id, None)
+                raise error
+            self._dropped.pop(conversation_id, None)
 
     def count(self) -> int:
-        self._expire()
-        return len(self._conversations)
+        with self._lock:
+            self._expire()
+            return len(self._conversations)
+
+
+def describe_drop(store: ConversationStore, dropped: DroppedConversation) -> str:
+    """Why a conversation is gone, in words for an error or a response."""
+    if dropped.reason == "evicted":
+        return (
+            f"it was evicted after {dropped.utterances} utterances to make room (the service keeps the "
+            f"{store.max_conversations} most recently active conversations)"
+        )
+    return f"it expired after {store.idle_seconds:g} s without an utterance (it had {dropped.utterances})"

@@ -21,3 +21,15 @@ class ConversationLimitError(PredictorError):
 
 class InvalidUtteranceError(PredictorError):
     """The utterance cannot be given to this model (wrong kind of input, bad ids, ...)."""
+
+
+class BudgetError(PredictorError):
+    """Preparing the request's text took longer than the service's time budget."""
+
+
+class ModelOutputError(PredictorError):
+    """The model gave a non-finite probability or user state; nothing was recorded."""
+
+
+class ConversationGoneError(PredictorError):
+    """The client expected a conversation the service no longer holds (``expected_index``)."""

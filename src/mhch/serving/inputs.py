@@ -2,8 +2,13 @@
 
 A raw-text run (one with a vocabulary) takes ``text`` only and computes token ids and
 features itself; a token-id run takes ``token_ids`` inside its vocabulary plus every
-per-utterance feature it was trained with. Anything else is an :class:`InvalidUtteranceError`
-that says what to send instead.
+per-utterance feature it was trained with, and nothing else. Values are checked, not only
+types: ids are integers (never booleans) inside the vocabulary, ``tf`` and ``sentiment_score``
+are finite numbers in [0, 1] (the range every training input had: scaled term frequencies and
+SnowNLP probabilities, see mhch.data.schema), ``pos`` ids are tag ids the model has rows for.
+A feature the model was not trained with is refused, the same way on every path, so that
+streaming and ``/score`` always see the same input. Anything else is an
+:class:`InvalidUtteranceError` that says what to send instead.
 """
 
 from __future__ import annotations
@@ -57,6 +62,8 @@ class UtteranceChecker:
         if self.vocab is not None:
             if text is None:
                 raise InvalidUtteranceError("this model was trained on raw text: send 'text'")
+            if not isinstance(text, str):
+                raise InvalidUtteranceError(f"'text' must be a string, got {type(text).__name__}")
             if token_ids is not None or features:
                 raise InvalidUtteranceError(
                     "this model was trained on raw text: send 'text' only (token ids and features "
@@ -70,6 +77,11 @@ class UtteranceChecker:
             raise InvalidUtteranceError(
                 "this model was trained on token ids and has no vocabulary for text: send 'token_ids'"
             )
+        if isinstance(token_ids, str | bytes) or not isinstance(token_ids, Sequence):
+            raise InvalidUtteranceError("'token_ids' must be a list of integer token ids")
+        not_ids = [i for i in token_ids if not _is_int(i)]
+        if not_ids:
+            raise InvalidUtteranceError(f"token ids must be integers, got {not_ids[0]!r}")
         ids = [int(i) for i in token_ids]
         bad = [i for i in ids if not 0 <= i < self.vocab_size]
         if bad:
@@ -96,7 +108,16 @@ class UtteranceChecker:
         return prepared
 
     def _check_features(self, ids: list[int], features: Mapping[str, Any] | None) -> dict[str, Any]:
+        if features is not None and not isinstance(features, Mapping):
+            raise InvalidUtteranceError("'features' must be an object of feature name -> values")
         features = dict(features or {})
+        extra = sorted(set(features) - set(self.required))
+        if extra:
+            trained = ", ".join(self.required) or "none"
+            raise InvalidUtteranceError(
+                f"this model was not trained with the feature(s) {', '.join(map(repr, extra))} "
+                f"(it was trained with: {trained}); leave them out"
+            )
         missing = [name for name in self.required if name not in features]
         if missing:
             raise InvalidUtteranceError(
@@ -110,14 +131,33 @@ class UtteranceChecker:
                     raise InvalidUtteranceError(
                         f"feature {name!r} must be a list with one value per token id"
                     )
-                if not all(isinstance(v, int | float) and math.isfinite(v) for v in values):
+                if not all(_is_number(v) and math.isfinite(v) for v in values):
                     raise InvalidUtteranceError(f"feature {name!r} must hold finite numbers")
+        if FEATURE_TERM_FREQUENCY in features:
+            features[FEATURE_TERM_FREQUENCY] = [float(v) for v in features[FEATURE_TERM_FREQUENCY]]
+            if not all(0.0 <= v <= 1.0 for v in features[FEATURE_TERM_FREQUENCY]):
+                raise InvalidUtteranceError(
+                    "feature 'tf' must hold scaled term frequencies in [0, 1] (the range it was trained on)"
+                )
         if FEATURE_POS in features:
             limit = self.pos_vocab_size
             if not all(float(v).is_integer() and 0 <= v < limit for v in features[FEATURE_POS]):
                 raise InvalidUtteranceError(f"feature 'pos' must hold integer tag ids in 0..{limit - 1}")
+            features[FEATURE_POS] = [int(v) for v in features[FEATURE_POS]]
         if FEATURE_SENTIMENT_SCORE in features:
             score = features[FEATURE_SENTIMENT_SCORE]
-            if not isinstance(score, int | float) or not math.isfinite(score):
-                raise InvalidUtteranceError("feature 'sentiment_score' must be a finite number")
+            if not _is_number(score) or not math.isfinite(score) or not 0.0 <= score <= 1.0:
+                raise InvalidUtteranceError(
+                    "feature 'sentiment_score' must be a finite number in [0, 1] (a SnowNLP probability)"
+                )
+            features[FEATURE_SENTIMENT_SCORE] = float(score)
         return features
+
+
+def _is_int(value: Any) -> bool:
+    # bool is an int subclass in Python: true must not pass as id 1.
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)

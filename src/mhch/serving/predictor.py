@@ -15,15 +15,23 @@ Where the pieces live:
 
 A conversation takes at most ``max_utterances`` utterances (never more than the model's own
 utterance limit, e.g. RSSN's 50 slots).
+
+Locking: preparing input (tokenising, SnowNLP, checking values) is done before the model lock
+is taken, optionally under a hard time budget (mhch.serving.budget), so one slow text never
+holds up other conversations' model steps; the conversation store has its own short lock, so
+counting conversations (``/health``) never waits on a model either. The model lock is held
+only for lookup, model step and recording.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 
@@ -38,11 +46,20 @@ from mhch.data.schema import (
 )
 from mhch.models.base import MHCHModel, is_streaming
 from mhch.serving.batch import predict_dialogues, predict_file
-from mhch.serving.conversations import ConversationSnapshot, ConversationStore, PredictorStats
+from mhch.serving.budget import BudgetExceeded, run_within
+from mhch.serving.conversations import (
+    ConversationSnapshot,
+    ConversationStore,
+    PredictorStats,
+    describe_drop,
+)
 from mhch.serving.decisions import UtteranceDecision, decisions_from_output
 from mhch.serving.errors import (
+    BudgetError,
+    ConversationGoneError,
     ConversationLimitError,
     InvalidUtteranceError,
+    ModelOutputError,
     NotServableError,
     PredictorError,
     UnknownConversationError,
@@ -69,6 +86,27 @@ __all__ = [
 ]
 
 DEFAULT_MAX_UTTERANCES = 1000  # per conversation, for models without their own limit
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class StreamedDecision(UtteranceDecision):
+    """A streamed utterance's decision, plus what happened to an earlier conversation of the
+    same id if this utterance started it again: ``"evicted"`` or ``"expired"`` (else None)."""
+
+    restarted: str | None = None
+    restart_detail: str | None = None
+
+
+def _check_finite(decisions: Sequence[UtteranceDecision], model_name: str) -> None:
+    """A non-finite probability or user state is a failed request, never a 200 answer."""
+    for d in decisions:
+        values = [d.probability, *(d.user_state or [])]
+        if not all(math.isfinite(v) for v in values):
+            raise ModelOutputError(
+                f"model {model_name!r} gave a non-finite output for utterance {d.index} "
+                f"(transfer probability {d.probability}); nothing was recorded"
+            )
 
 
 class HandoffPredictor:
@@ -113,7 +151,7 @@ class HandoffPredictor:
         model_limit = self.truncation.max_utterances
         limit = max_utterances or model_limit or DEFAULT_MAX_UTTERANCES
         self.max_utterances = min(limit, model_limit) if model_limit else limit
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # the model lock: model steps and their store updates
         self._conversations = ConversationStore(max_conversations, float(idle_seconds), clock)
         self.stats: PredictorStats = self._conversations.stats
 
@@ -171,6 +209,18 @@ class HandoffPredictor:
         """Check one input utterance against what the model was trained on and prepare it."""
         return self._inputs.make_utterance(role, text, token_ids, features)
 
+    def _prepare(self, work: Callable[[], T], budget_seconds: float | None) -> T:
+        """Input preparation, outside the model lock; stopped after ``budget_seconds``."""
+        if budget_seconds is None:
+            return work()
+        try:
+            return run_within(budget_seconds, work)[0]
+        except BudgetExceeded:
+            raise BudgetError(
+                f"preparing the text of this request took more than {budget_seconds:g} s, the "
+                "service's limit; send shorter or fewer utterances"
+            ) from None
+
     # ---- streaming ---------------------------------------------------------------------------
 
     def add_utterance(
@@ -180,18 +230,39 @@ class HandoffPredictor:
         text: str | None = None,
         token_ids: Sequence[int] | None = None,
         features: Mapping[str, Any] | None = None,
-    ) -> UtteranceDecision:
-        """Score the next utterance of a conversation (created on its first utterance)."""
+        expected_index: int | None = None,
+        budget_seconds: float | None = None,
+    ) -> StreamedDecision:
+        """Score the next utterance of a conversation (created on its first utterance).
+
+        ``expected_index``: the index the caller believes this utterance gets; if the service
+        holds a different number of utterances for the conversation (evicted, expired, server
+        restarted), nothing happens and :class:`ConversationGoneError` says why.
+        A bad utterance or a non-finite model output leaves the conversation as it was."""
+        utterance = self._prepare(
+            lambda: self.make_utterance(role, text, token_ids, features), budget_seconds
+        )
         with self._lock:
-            now, conversation = self._conversations.lookup(conversation_id)
+            now, conversation, dropped = self._conversations.lookup(conversation_id)
             index = 0 if conversation is None else len(conversation.decisions)
+            if expected_index is not None and expected_index != index:
+                why = (
+                    describe_drop(self._conversations, dropped)
+                    if dropped is not None and conversation is None
+                    else "the service does not know it (never seen, deleted, or the server restarted)"
+                    if conversation is None
+                    else "the service holds a different history"
+                )
+                raise ConversationGoneError(
+                    f"conversation {conversation_id!r} has {index} utterances here, but this utterance "
+                    f"expects index {expected_index}: {why}. Nothing was recorded; send the utterance "
+                    "without expected_index (or with 0) to start the conversation again"
+                )
             if index >= self.max_utterances:
                 raise ConversationLimitError(
                     f"conversation {conversation_id!r} already has {index} utterances, the most this "
                     f"service keeps for model {self.model_name!r}"
                 )
-            # Checked before any state changes: a bad utterance leaves the conversation as it was.
-            utterance = self.make_utterance(role, text, token_ids, features)
             state = self.model.init_stream() if conversation is None else conversation.state
             batch = collate([Dialogue(conversation_id, [utterance])], self.truncation)
             with torch.no_grad():
@@ -200,24 +271,33 @@ class HandoffPredictor:
                 except NotImplementedError as err:
                     raise NotServableError(f"model {self.model_name!r} cannot stream: {err}") from None
             decision = decisions_from_output(output, 0, 1, [utterance.role], self.threshold, index)[0]
+            _check_finite([decision], self.model_name)  # before recording: the old state stays
             self._conversations.record(conversation_id, conversation, state, decision, now)
-            return decision
+        if dropped is None or conversation is not None:
+            return StreamedDecision(**vars(decision))
+        return StreamedDecision(
+            **vars(decision),
+            restarted=dropped.reason,
+            restart_detail=f"an earlier conversation {conversation_id!r} is gone: "
+            f"{describe_drop(self._conversations, dropped)}; this utterance started it again at index 0",
+        )
 
     def get(self, conversation_id: str) -> ConversationSnapshot:
-        with self._lock:
-            return self._conversations.snapshot(conversation_id)
+        return self._conversations.snapshot(conversation_id)
 
     def delete(self, conversation_id: str) -> None:
-        with self._lock:
+        with self._lock:  # not while a step of this conversation is running
             self._conversations.delete(conversation_id)
 
     def conversation_count(self) -> int:
-        with self._lock:
-            return self._conversations.count()
+        """Never waits on a model step (the store has its own short lock)."""
+        return self._conversations.count()
 
     # ---- whole dialogues ---------------------------------------------------------------------
 
-    def score_dialogue(self, utterances: Sequence[Mapping[str, Any]]) -> list[UtteranceDecision]:
+    def score_dialogue(
+        self, utterances: Sequence[Mapping[str, Any]], budget_seconds: float | None = None
+    ) -> list[UtteranceDecision]:
         """Decisions for every utterance of one dialogue in one batch pass (no state kept).
         Each item has ``role`` and ``text`` or ``token_ids`` (and optional ``features``)."""
         if not utterances:
@@ -227,11 +307,13 @@ class HandoffPredictor:
                 f"the dialogue has {len(utterances)} utterances; model {self.model_name!r} is served for "
                 f"at most {self.max_utterances}"
             )
-        prepared = self._inputs.make_dialogue(utterances)
+        prepared = self._prepare(lambda: self._inputs.make_dialogue(utterances), budget_seconds)
         with self._lock:
-            return predict_dialogues(
+            decisions = predict_dialogues(
                 self.model, [Dialogue("dialogue", prepared)], self.truncation, self.threshold
             )[0]
+        _check_finite(decisions, self.model_name)
+        return decisions
 
     def describe(self) -> dict[str, Any]:
         return {

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
 
 RoleName = Literal["customer", "agent"]
 CONVERSATION_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
@@ -19,9 +19,19 @@ class UtteranceIn(BaseModel):
 
     role: RoleName
     text: str | None = Field(default=None, description="raw text (runs trained on raw text)")
-    token_ids: list[int] | None = Field(default=None, description="token ids (runs trained on ids)")
+    # StrictInt: JSON true is not id 1, and 3.0 or "3" are not ids either.
+    token_ids: list[StrictInt] | None = Field(default=None, description="token ids (runs trained on ids)")
     features: dict[str, Any] | None = Field(
-        default=None, description="per-token tf / pos lists and sentiment_score, for id runs that need them"
+        default=None,
+        description="per-token tf (in [0, 1]) / pos lists and sentiment_score (in [0, 1]), exactly the "
+        "features an id-trained run was trained with (GET /model: required_features); others are refused",
+    )
+    expected_index: StrictInt | None = Field(
+        default=None,
+        ge=0,
+        description="streaming only: the index this utterance should get. If the service holds a different "
+        "number of utterances for the conversation (evicted, expired, server restarted), the answer is "
+        "409 and nothing is recorded. Ignored by /score.",
     )
 
     @model_validator(mode="after")
@@ -42,6 +52,12 @@ class DecisionOut(BaseModel):
 
 class UtteranceDecisionOut(DecisionOut):
     conversation_id: str
+    restarted: Literal["evicted", "expired"] | None = Field(
+        default=None,
+        description="set when an earlier conversation of this id was dropped (LRU eviction or idle expiry) "
+        "and this utterance started it again at index 0",
+    )
+    restart_detail: str | None = None
 
 
 class ConversationOut(BaseModel):
