@@ -21,20 +21,20 @@ def test_store_keeps_the_most_recently_active_and_drops_idle_ones() -> None:
     now = [0.0]
     store = ConversationStore(max_conversations=2, idle_seconds=10.0, clock=lambda: now[0])
     for cid in ("a", "b"):
-        at, found = store.lookup(cid)
+        at, found, _ = store.lookup(cid)
         assert found is None
         store.record(cid, found, f"state-{cid}", _decision(0), at)
     now[0] = 1.0
-    at, a = store.lookup("a")
+    at, a, _ = store.lookup("a")
     store.record("a", a, "state-a2", _decision(1), at)  # a is now the most recent
-    at, c = store.lookup("c")
+    at, c, _ = store.lookup("c")
     store.record("c", c, "state-c", _decision(0), at)  # evicts b
     assert store.count() == 2 and store.stats.evicted == 1 and store.stats.utterances == 4
     with pytest.raises(UnknownConversationError, match="'b'"):
         store.snapshot("b")
     snapshot = store.snapshot("a")
     assert [d.index for d in snapshot.decisions] == [0, 1] and snapshot.idle_seconds == 0.0
-    _, found = store.lookup("a")
+    _, found, _ = store.lookup("a")
     assert found is not None and found.state == "state-a2"
     now[0] = 11.0  # a and c idle for 10 s: both expire
     assert store.count() == 0 and store.stats.expired == 2

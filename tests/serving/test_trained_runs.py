@@ -25,10 +25,11 @@ def _assert_stream_equals_offline(predictor: HandoffPredictor, raw: list[Any], p
     offline = predict(predictor.model, prepared, predictor.truncation)
     batch = predict_dialogues(predictor.model, prepared, predictor.truncation, predictor.threshold)
     checked = 0
+    required = predictor.describe()["required_features"]  # the service refuses any other feature
     for dialogue, expected, decisions in zip(raw, offline, batch, strict=True):
         assert len(expected.transfer_probs) == min(len(dialogue), predictor.max_utterances)
         for i, u in enumerate(dialogue.utterances[: len(expected.transfer_probs)]):
-            features = u.features if predictor.vocab is None else None
+            features = {k: u.features[k] for k in required} if predictor.vocab is None else None
             got = predictor.add_utterance(dialogue.id, u.role, u.text, u.token_ids, features)
             assert got.index == i
             assert got.probability == pytest.approx(expected.transfer_probs[i], abs=1e-5)
