@@ -151,6 +151,7 @@ class HandoffPredictor:
         model_limit = self.truncation.max_utterances
         limit = max_utterances or model_limit or DEFAULT_MAX_UTTERANCES
         self.max_utterances = min(limit, model_limit) if model_limit else limit
+        self._warm = False  # warm_up() done: lazy text resources are loaded
         self._lock = threading.RLock()  # the model lock: model steps and their store updates
         self._conversations = ConversationStore(max_conversations, float(idle_seconds), clock)
         self.stats: PredictorStats = self._conversations.stats
@@ -192,6 +193,7 @@ class HandoffPredictor:
             neutral = {FEATURE_TERM_FREQUENCY: [0.0], FEATURE_POS: [0], FEATURE_SENTIMENT_SCORE: 0.5}
             features = {name: neutral[name] for name in self._inputs.required}
             utterances = [self.make_utterance(Role.CUSTOMER, token_ids=[1], features=features)]
+        self._warm = True
         with self._lock, torch.no_grad():
             state = self.model.init_stream()
             for utterance in utterances:
@@ -213,6 +215,8 @@ class HandoffPredictor:
         """Input preparation, outside the model lock; stopped after ``budget_seconds``."""
         if budget_seconds is None:
             return work()
+        if not self._warm:  # loading jieba/SnowNLP takes seconds: not on a request's budget
+            self.warm_up()
         try:
             return run_within(budget_seconds, work)[0]
         except BudgetExceeded:
