@@ -229,6 +229,11 @@ def test_failure1_slow_text_is_cut_off_and_health_never_waits(tiny_run: TinyRun)
         assert r.status_code == 413 and "took more than 0.5 s" in r.json()["detail"], r.text
         assert results["seconds"] < 2.0
         assert predictor.conversation_count() == 1  # "slow" was not created
+        # The interrupted tokeniser left nothing broken: the same text scores as on a fresh predictor.
+        fresh = HandoffPredictor(tiny_run.run)
+        expected = fresh.add_utterance("fresh", "customer", text="快递呢").probability
+        after = _post(client, "after", {"role": "customer", "text": "快递呢"}).json()
+        assert after["transfer_probability"] == pytest.approx(expected, abs=1e-6)
 
         # /health does not wait for a model step in progress either.
         release = threading.Event()
