@@ -2,6 +2,12 @@
 
     python benchmarks/stream_latency.py --run RUN [--conversations 20] [--length 30]
     python benchmarks/stream_latency.py --demo     # trains a tiny causal DAMI on the fixture first
+    python benchmarks/stream_latency.py --model dami --dataset clothing [--params JSON] [--profile]
+
+``--model`` times the model step alone on a freshly built model of the documented sizes (weights
+random: latency does not depend on them) over real test dialogues of ``--dataset``
+(MHCH_DATA_DIR), see :func:`model_step_report`; it uses only init_stream / stream_step, so the
+same script measures an older checkout (PYTHONPATH) for a before/after comparison.
 
 For each conversation (utterances cycled from tests/fixtures/raw_dialogues.jsonl, or random
 token ids for id-trained runs) and each position t it times, in eval mode on CPU:
@@ -58,6 +64,91 @@ def fixture_turns() -> list[tuple[Role, str]]:
     ]
 
 
+def _percentiles(values: list[float]) -> dict[str, float]:
+    ms = 1000.0
+    return {q: round(float(np.percentile(values, p)) * ms, 3) for q, p in (("p50", 50), ("p99", 99))}
+
+
+def model_step_report(args: argparse.Namespace) -> dict:
+    """Per-utterance ``collate`` and ``stream_step`` times of one model on real dialogues.
+
+    Every utterance of the first ``--conversations`` test dialogues (up to the model's slots) is
+    streamed, after ``--warm-up`` untimed conversations; the streamed handoff probabilities are
+    checked against one offline forward of each dialogue.
+    """
+    import os
+
+    from mhch.catalog import DataInfo, build_model
+    from mhch.data.registry import load_dataset
+
+    data = load_dataset(args.dataset, Path(os.environ.get("MHCH_DATA_DIR", "data")))
+    dialogues = data.parts["test"]
+    first = dialogues[0].utterances[0].features
+    info = DataInfo(
+        vocab_size=data.vocab_size,
+        embeddings=data.embeddings,
+        has_term_frequency="tf" in first,
+        has_pos="pos" in first,
+        has_sentiment_score="sentiment_score" in first,
+    )
+    torch.manual_seed(0)
+    model, _ = build_model(args.model, json.loads(args.params), info)
+    model.eval()
+    truncation = model.truncation
+    steps: list[float] = []
+    step_cpu: list[float] = []
+    collates: list[float] = []
+    max_diff = 0.0
+    picked = dialogues[: args.warm_up + args.conversations]
+    with torch.no_grad():
+        for c, dialogue in enumerate(picked):
+            utterances = dialogue.utterances[: truncation.max_utterances]
+            offline = model(collate([Dialogue("o", utterances)], truncation)).handoff_probs[0]
+            state = model.init_stream()
+            for t, u in enumerate(utterances):
+                start = time.perf_counter()
+                batch = collate([Dialogue("s", [u])], truncation)
+                middle, cpu = time.perf_counter(), time.thread_time()
+                output, state = model.stream_step(state, batch)
+                end, cpu_end = time.perf_counter(), time.thread_time()
+                if c >= args.warm_up:
+                    collates.append(middle - start)
+                    steps.append(end - middle)
+                    step_cpu.append(cpu_end - cpu)
+                diff = float((output.handoff_probs[0, 0] - offline[t]).abs().max())
+                max_diff = max(max_diff, diff)
+        if args.profile:
+            _profile_one_conversation(model, picked[-1].utterances[: truncation.max_utterances], truncation)
+    return {
+        "model": args.model,
+        "params": json.loads(args.params),
+        "dataset": args.dataset,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "utterances": len(steps),
+        "max_abs_diff_stream_vs_offline": max_diff,
+        "stream_step_ms": _percentiles(steps),
+        # this thread's CPU time: what the step costs without the waits a loaded machine adds
+        "stream_step_cpu_ms": _percentiles(step_cpu),
+        "collate_ms": _percentiles(collates),
+        "collate_plus_step_ms": _percentiles([a + b for a, b in zip(steps, collates, strict=True)]),
+    }
+
+
+def _profile_one_conversation(model: torch.nn.Module, utterances: list, truncation) -> None:
+    """torch.profiler table of the stream steps of one conversation (operator self time)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    batches = [collate([Dialogue("p", [u])], truncation) for u in utterances]
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        state = model.init_stream()
+        for batch in batches:
+            _, state = model.stream_step(state, batch)
+    print(f"profile: {len(batches)} stream steps")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -65,6 +156,11 @@ def main() -> None:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--run", type=Path, help="run directory of a causal model")
     source.add_argument("--demo", action="store_true", help="train a tiny causal DAMI on the fixture first")
+    source.add_argument("--model", help="time the model step of a fresh model of this name (real data)")
+    parser.add_argument("--dataset", default="clothing", help="with --model: dataset of the dialogues")
+    parser.add_argument("--params", default="{}", help="with --model: model parameters as JSON")
+    parser.add_argument("--warm-up", type=int, default=2, help="with --model: untimed conversations")
+    parser.add_argument("--profile", action="store_true", help="with --model: print a torch.profiler table")
     parser.add_argument("--conversations", type=int, default=20)
     parser.add_argument(
         "--length", type=int, default=30, help="utterances per conversation (capped by the model)"
@@ -73,6 +169,18 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.model:
+        report = model_step_report(args)
+        if args.json:
+            print(json.dumps(report))
+            return
+        print(f"{report['model']} {json.dumps(report['params'])} on {report['dataset']}: "
+              f"{report['utterances']} utterances, {report['threads']} thread(s), torch {report['torch']}, "
+              f"load {report['load_average']}; max |stream - offline| = "
+              f"{report['max_abs_diff_stream_vs_offline']:.2e}")  # fmt: skip
+        for name in ("stream_step_ms", "stream_step_cpu_ms", "collate_ms", "collate_plus_step_ms"):
+            print(f"{name:>22}: p50 {report[name]['p50']:.3f} ms, p99 {report[name]['p99']:.3f} ms")
+        return
 
     from mhch.serving.predictor import HandoffPredictor
 

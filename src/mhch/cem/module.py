@@ -190,6 +190,7 @@ class CEM(MHCHModel):
             running = RunningUserState(slots=self.slots, roles=self.settings.us_roles)
         return CEMStreamState(backbone=self._streaming_backbone().init_stream(), user_state=running)
 
+    @torch.inference_mode()
     def stream_step(self, state: CEMStreamState, utterance: Batch) -> tuple[ModelOutput, CEMStreamState]:
         """One new utterance (B = 1, T = 1); outputs equal the offline forward at its position."""
         output, backbone_state = self._streaming_backbone().stream_step(state.backbone, utterance)

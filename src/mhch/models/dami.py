@@ -44,6 +44,7 @@ from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
 from mhch.models.encoders import PackedBiLSTM, dropout_real
 from mhch.models.layers import check_id_range, init_embedding, init_lstm_per_matrix_glorot, require_causal
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
+from mhch.models.stream_ops import bilstm_row, lstm_cell_step
 
 SENTIMENT_DIM = 1  # one scalar per utterance
 CAUSAL_LEAK = "DAMI's context attention sees later utterances"  # why faithful mode cannot stream
@@ -72,7 +73,7 @@ class DamiStreamState:
 
     utterance_vectors: [t, Z] the z_j (matching features M_t are dot products with them).
     dialogue_states: [t, H] the dialogue-LSTM outputs h_j (context-attention keys and values).
-    lstm_state: the dialogue LSTM's (h, c), each [1, 1, H], or None before the first utterance.
+    lstm_state: the dialogue LSTM's (h, c), each [1, H], or None before the first utterance.
     """
 
     utterance_vectors: torch.Tensor
@@ -312,11 +313,14 @@ class DAMI(MHCHModel):
             lstm_state=None,
         )
 
+    @torch.inference_mode()
     def stream_step(self, state: DamiStreamState, utterance: Batch) -> tuple[ModelOutput, DamiStreamState]:
         """Score one new utterance given the cached earlier ones; nothing earlier is re-encoded.
 
         ``utterance`` is ``collate([Dialogue(id, [u])], model.truncation)``. Equals the offline
-        forward at this position (causal mode only).
+        forward at this position (causal mode only). Only the new utterance's row is computed:
+        its tokens unpadded through one bidirectional LSTM call, its matching features as dot
+        products with the cached z_j, one dialogue-LSTM cell step (:mod:`mhch.models.stream_ops`).
         """
         require_causal(self, CAUSAL_LEAK)
         if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
@@ -330,12 +334,14 @@ class DAMI(MHCHModel):
                 f"conversation {utterance.dialogue_ids[0]!r} reached DAMI's {slots} utterance slots; "
                 f"the model cannot score utterance {t + 1} (start a new stream)"
             )
-        z = self.utterance_vectors(utterance)  # [1, Z]
+        self._check_batch(utterance)
+        z = self._stream_utterance_vector(utterance)  # [1, Z]
         similarity = z.new_zeros(1, slots)
-        similarity[:, :t] = z @ state.utterance_vectors.T
+        if t:
+            similarity[:, :t] = z @ state.utterance_vectors.T
         g = self.matching_dropout(torch.relu(self.matching(torch.cat([z, similarity], dim=-1))))
-        out, lstm_state = self.dialogue_rnn(g[:, None, :], state.lstm_state)
-        h = self.dialogue_dropout(out[:, 0])  # [1, H]
+        lstm_state = lstm_cell_step(self.dialogue_rnn, g, state.lstm_state)
+        h = self.dialogue_dropout(lstm_state[0])  # [1, H]
         keys = torch.cat([state.dialogue_states, h], dim=0)  # h_0 .. h_t
         weights = torch.softmax(h @ self.context_weight @ keys.T, dim=-1)  # [1, t + 1]
         probs = self._output(weights @ keys, h)
@@ -348,6 +354,27 @@ class DAMI(MHCHModel):
             lstm_state=lstm_state,
         )
         return output, new_state
+
+    def _stream_utterance_vector(self, utterance: Batch) -> torch.Tensor:
+        """z [1, Z] of a one-utterance batch, as :meth:`utterance_vectors` computes it, on the
+        unpadded token row and with the role's attention branch only."""
+        cfg = self.config
+        inputs = self._flat_inputs(utterance)
+        n = int(inputs.lengths[0])
+        sentiment = inputs.sentiment
+        if n == 0:  # D3: zero BiLSTM outputs and state, so a zero attended vector
+            empty = sentiment.new_zeros(1, 2 * cfg.rnn_dim)
+            return self._utterance_vector(empty, empty, sentiment)
+        token_ids = inputs.token_ids[:, :n]
+        words = self._word_inputs(token_ids, inputs.pos_ids[:, :n])[0]  # [n, W]
+        outputs, final = bilstm_row(self.utterance_encoder, words)
+        difficulty = 1.0 - inputs.term_frequency[0, :n]
+        scores = self._branch_scores(words, difficulty, bool(inputs.is_customer[0]))
+        # Padding's finite-fill logits get softmax weight exactly 0 offline: the real tokens suffice.
+        attended = torch.softmax(scores, dim=-1) @ outputs
+        if not cfg.single_branch_attention:
+            attended = attended + outputs.sum(dim=0) / cfg.token_slots
+        return self._utterance_vector(attended[None], final[None], sentiment)
 
     @property
     def truncation(self) -> Truncation:

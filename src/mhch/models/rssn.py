@@ -52,6 +52,7 @@ from mhch.models.layers import (
     require_causal,
 )
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
+from mhch.models.stream_ops import bilstm_row, lstm_cell_step
 
 FORGET_BIAS = 1.0  # TF LSTMCell / BasicLSTMCell default
 LAYER_NORM_EPS = 1e-8  # the original's hand-written LayerNorm (biased variance)
@@ -241,7 +242,7 @@ class RSSNStreamState:
     utterances: torch.Tensor  # [t, d_u] utterance vectors U (similarity features S)
     mhch_keys: torch.Tensor  # [t, D] M rows (MHCH->SSA keys)
     customer_values: torch.Tensor  # [k, D] P rows of customer utterances (SSA->MHCH keys)
-    lstm_state: tuple[torch.Tensor, torch.Tensor] | None  # MHCH LSTM (h, c)
+    lstm_state: tuple[torch.Tensor, torch.Tensor] | None  # MHCH LSTM (h, c), each [1, H]
     attention_keys: torch.Tensor  # [1, heads, t, D/heads] transformer keys of previous q
     attention_values: torch.Tensor  # [1, heads, t, D/heads]
     pool_logits: torch.Tensor  # [t] satisfaction pooling logits e_t
@@ -456,12 +457,14 @@ class RSSN(MHCHModel):
             is_customer=torch.zeros(0, dtype=torch.bool, device=ref.device),
         )
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def stream_step(self, state: RSSNStreamState, utterance: Batch) -> tuple[ModelOutput, RSSNStreamState]:
         """Score one new utterance (``collate([Dialogue(id, [u])], model.truncation)``) without
         re-encoding earlier ones. Outputs equal the offline causal forward at this position;
         the satisfaction and pooling weight are those of the conversation so far. Call
-        ``model.eval()`` first (dropout would otherwise apply). The given state is not changed."""
+        ``model.eval()`` first (dropout would otherwise apply). The given state is not changed.
+        Only the new utterance's row is computed (:meth:`_stream_utterance_vector`, one MHCH-LSTM
+        cell step)."""
         require_causal(self, CAUSAL_LEAK)
         if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
             raise ValueError(
@@ -477,9 +480,10 @@ class RSSN(MHCHModel):
         self._check_batch(utterance)
         is_customer = bool(utterance.is_customer[0, 0])
 
-        u = self._finish_utterances(self._encode_tokens(utterance.token_ids, utterance.token_lengths))
+        u = self._stream_utterance_vector(utterance)
         similarity = u.new_zeros(1, self.config.slots)
-        similarity[0, :t] = state.utterances @ u[0]
+        if t:
+            similarity[0, :t] = state.utterances @ u[0]
         context = torch.cat([u, similarity], dim=-1)
         m = torch.relu(self.mhch_projection(context))  # [1, D]
         p = torch.relu(self.ssa_projection(context))
@@ -490,8 +494,8 @@ class RSSN(MHCHModel):
         else:
             shared = torch.zeros_like(m)
         fused = torch.relu(self.sharing(torch.cat([shared, m], dim=-1)))
-        lstm_out, lstm_state = self.mhch_lstm(fused[None], state.lstm_state)
-        handoff = torch.softmax(self.handoff_head(lstm_out[0]), dim=-1)  # [1, 2]
+        lstm_state = lstm_cell_step(self.mhch_lstm, fused, state.lstm_state)
+        handoff = torch.softmax(self.handoff_head(lstm_state[0]), dim=-1)  # [1, 2]
 
         mhch_keys = torch.cat([state.mhch_keys, m])
         gamma = torch.softmax((p @ mhch_keys.T) * self.position_weights[t], dim=-1)
@@ -531,6 +535,20 @@ class RSSN(MHCHModel):
             is_customer=customers,
         )
         return output, new_state
+
+    def _stream_utterance_vector(self, utterance: Batch) -> torch.Tensor:
+        """u [1, d_u] of a one-utterance batch as the offline path computes it, on the unpadded
+        token row (a zero-length utterance has zero encoder outputs and state, so [a; s] = 0)."""
+        n = int(utterance.token_lengths[0])
+        if n == 0:
+            vectors = self.pool_weight.new_zeros(1, 4 * self.config.rnn_dim)
+        else:
+            embedded = self.embedding_dropout(self.embedding(utterance.token_ids[0, :n]))  # all real
+            outputs, final = bilstm_row(self.token_encoder, embedded)
+            lengths = utterance.token_lengths[:1]
+            attended = self.word_attention(outputs[None], lengths, self.config.token_slots)
+            vectors = torch.cat([attended, final[None]], dim=-1)
+        return self._finish_utterances(vectors)
 
 
 def build(config: ModelConfig, data: DataInfo) -> RSSN:

@@ -1,0 +1,64 @@
+"""Single-utterance kernels for the models' ``stream_step``: one live utterance is one row of
+known length, so the batch machinery of the offline path (packing, padded grids, per-row
+masks) is pure overhead there. Each function computes what its batched counterpart computes
+for that one row, through fewer and larger operators.
+
+Only the streaming paths use this module; the offline forward never does.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mhch.models.encoders import PackedBiLSTM
+
+
+def bilstm_row(encoder: PackedBiLSTM, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``encoder`` on one utterance of exact length: inputs [L, D], L >= 1, all real.
+
+    Returns (outputs [L, 2H], final [2H]) as ``encoder(inputs[None], tensor([L]))`` would: the
+    two directions run as one bidirectional LSTM call on the unpadded row (reversing a row
+    without padding is what packing does for it), with the encoder's dropouts applied the same
+    way (a row with no padding is all "real" positions).
+    """
+    dropout = encoder.input_dropout
+    separate = encoder.separate and dropout.training and dropout.p > 0
+    fw_in = dropout(inputs)
+    bw_in = dropout(inputs) if separate else fw_in
+    h = encoder.hidden_size
+    fw_weights, bw_weights = encoder.forward_rnn._flat_weights, encoder.backward_rnn._flat_weights
+    if not separate:
+        outputs, last = _lstm(fw_in, [*fw_weights, *bw_weights], h, bidirectional=True)
+        final = last.reshape(2 * h)  # [h_forward_last ; h_backward_first]
+    else:  # separate input-dropout masks (training-mode streaming only): the two directions apart
+        fw_out, fw_h = _lstm(fw_in, fw_weights, h, bidirectional=False)
+        bw_out, bw_h = _lstm(bw_in.flip(0), bw_weights, h, bidirectional=False)
+        outputs = torch.cat([fw_out, bw_out.flip(0)], dim=-1)
+        final = torch.cat([fw_h[0], bw_h[0]])
+    return encoder.output_dropout(outputs), final
+
+
+def _lstm(
+    inputs: torch.Tensor, weights: list[torch.Tensor], hidden: int, bidirectional: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One-layer LSTM over [L, D] from a zero state -> (outputs [L, dirs * H], last h [dirs, H])."""
+    directions = 2 if bidirectional else 1
+    zeros = inputs.new_zeros(directions, 1, hidden)
+    # aten's lstm (what nn.LSTM calls) without nn.LSTM's per-call argument checks
+    outputs, last, _ = torch.lstm(inputs[:, None, :], (zeros, zeros), weights, True, 1, 0.0, False,
+                                  bidirectional, False)  # fmt: skip
+    return outputs[:, 0], last[:, 0]
+
+
+def lstm_cell_step(
+    lstm: nn.LSTM, inputs: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One step of a one-layer unidirectional ``lstm`` for one row: inputs [1, D], state (h, c)
+    each [1, H] or None (zeros). Returns (h, c), h being the step's output."""
+    if state is None:
+        zeros = inputs.new_zeros(1, lstm.hidden_size)
+        state = (zeros, zeros)
+    w_ih, w_hh, b_ih, b_hh = lstm._flat_weights
+    h, c = torch.lstm_cell(inputs, state, w_ih, w_hh, b_ih, b_hh)
+    return h, c
