@@ -8,6 +8,8 @@ Only the streaming paths use this module; the offline forward never does.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -27,7 +29,7 @@ def bilstm_row(encoder: PackedBiLSTM, inputs: torch.Tensor) -> tuple[torch.Tenso
     fw_in = dropout(inputs)
     bw_in = dropout(inputs) if separate else fw_in
     h = encoder.hidden_size
-    fw_weights, bw_weights = encoder.forward_rnn._flat_weights, encoder.backward_rnn._flat_weights
+    fw_weights, bw_weights = _weights(encoder.forward_rnn), _weights(encoder.backward_rnn)
     if not separate:
         outputs, last = _lstm(fw_in, [*fw_weights, *bw_weights], h, bidirectional=True)
         final = last.reshape(2 * h)  # [h_forward_last ; h_backward_first]
@@ -37,6 +39,12 @@ def bilstm_row(encoder: PackedBiLSTM, inputs: torch.Tensor) -> tuple[torch.Tenso
         outputs = torch.cat([fw_out, bw_out.flip(0)], dim=-1)
         final = torch.cat([fw_h[0], bw_h[0]])
     return encoder.output_dropout(outputs), final
+
+
+def _weights(lstm: nn.LSTM) -> list[torch.Tensor]:
+    """The LSTM's flat weight list; torch types it with optional entries, but a one-layer LSTM
+    with biases (every LSTM of these models) has none missing."""
+    return cast(list[torch.Tensor], lstm._flat_weights)
 
 
 def _lstm(
@@ -59,6 +67,6 @@ def lstm_cell_step(
     if state is None:
         zeros = inputs.new_zeros(1, lstm.hidden_size)
         state = (zeros, zeros)
-    w_ih, w_hh, b_ih, b_hh = lstm._flat_weights
+    w_ih, w_hh, b_ih, b_hh = _weights(lstm)
     h, c = torch.lstm_cell(inputs, state, w_ih, w_hh, b_ih, b_hh)
     return h, c
