@@ -20,7 +20,7 @@ def _inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 @pytest.mark.parametrize("separate", [False, True])
 def test_bucketed_and_packed_training_agree_in_outputs_and_gradients(separate: bool) -> None:
     torch.manual_seed(0)
-    bucketed = PackedBiLSTM(6, 5, separate_direction_inputs=separate, buckets=3)
+    bucketed = PackedBiLSTM(6, 5, separate_direction_inputs=separate, buckets=3, training_layout="bucketed")
     packed = PackedBiLSTM(6, 5, separate_direction_inputs=separate, training_layout="packed")
     packed.load_state_dict(bucketed.state_dict())
     x, lengths = _inputs()

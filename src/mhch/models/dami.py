@@ -42,6 +42,7 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 from mhch.data.batching import Batch, Truncation
 from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput
 from mhch.models.encoders import PackedBiLSTM, dropout_real
+from mhch.models.flat import FlatTokens, segment_sum
 from mhch.models.layers import check_id_range, init_embedding, init_lstm_per_matrix_glorot, require_causal
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
 
@@ -59,8 +60,9 @@ class DamiConfig(ModelConfig):
     pos_dim: int = Field(52, gt=0)
     mode: Literal["faithful", "causal"] = "causal"
     single_branch_attention: bool = False
-    # how training keeps the utterance BiLSTM off padding (mhch.models.encoders.PackedBiLSTM)
-    encoder_training_layout: Literal["bucketed", "packed"] = "bucketed"
+    # how training keeps the utterance BiLSTM off padding (mhch.models.encoders.PackedBiLSTM); eval
+    # always runs packed. "fused"/"flat" are CPU layouts (elsewhere they run as "bucketed").
+    encoder_training_layout: Literal["fused", "flat", "bucketed", "packed"] = "fused"
     use_term_frequency: bool = True
     use_pos: bool = True
     use_sentiment: bool = True
@@ -176,7 +178,9 @@ class DAMI(MHCHModel):
     def _utterance_grid(self, batch: Batch) -> torch.Tensor:
         """z on the fixed slot grid [B, slots, 4H + 1]; slots past a dialogue's end are zero."""
         bsz, tmax = batch.mask.shape
-        flat = self._encode(self._flat_inputs(batch))
+        inputs = self._flat_inputs(batch)
+        flat_layout = self.utterance_encoder.uses_flat_layout(batch.token_ids.device)
+        flat = self._encode_flat(inputs) if flat_layout else self._encode(inputs)
         z = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
         z[:, :tmax][batch.mask] = flat
         return z
@@ -216,6 +220,40 @@ class DAMI(MHCHModel):
         outputs, final = self.utterance_encoder(words, inputs.lengths)
         valid = torch.arange(width, device=words.device)[None, :] < inputs.lengths[:, None]
         attended = self._attend_real_tokens(words, outputs, valid, inputs)
+        return self._utterance_vector(attended, final, inputs.sentiment)
+
+    def _encode_flat(self, inputs: _UtteranceInputs) -> torch.Tensor:
+        """:meth:`_encode` on the flat token layout (training, ``encoder_training_layout``
+        "fused"/"flat"): the same dropout draws and numbers up to rounding, no [R, L, D] grid."""
+        flat = FlatTokens.from_lengths(inputs.lengths, inputs.token_ids.shape[1])
+        ids = inputs.token_ids[flat.valid]
+        emb = self.embedding(ids)
+        # dropout where token_ids != 0, as _word_inputs (a real token may have id 0)
+        nonzero = ids != 0
+        if bool(nonzero.all()):
+            emb = self.embedding_dropout(emb)
+        elif self.embedding_dropout.training and self.embedding_dropout.p > 0:
+            dropped = torch.zeros_like(emb)
+            dropped[nonzero] = self.embedding_dropout(emb[nonzero])
+            emb = dropped
+        pe = self.positions[flat.position] * (emb != 0).to(emb.dtype)
+        pos = F.one_hot(inputs.pos_ids[flat.valid], self.config.pos_dim).to(emb.dtype)
+        words = torch.cat([emb, pe, pos], dim=-1)
+        outputs, final = self.utterance_encoder.forward_flat(words, flat)
+
+        difficulty = 1.0 - inputs.term_frequency[flat.valid]
+        token_customer = inputs.is_customer[flat.row]
+        scores = words.new_empty(words.shape[0])
+        for customer in (True, False):
+            pick = token_customer if customer else ~token_customer
+            scores[pick] = self._branch_scores(words[pick], difficulty[pick], customer)
+        # the grid's [R, L] softmax as _attend_real_tokens (padding gets exactly 0), read back flat
+        logits = torch.full(flat.valid.shape, MASK_FILL, dtype=words.dtype, device=words.device)
+        logits[flat.valid] = scores
+        weights = torch.softmax(logits, dim=-1)[flat.valid]
+        attended = segment_sum(weights[:, None] * outputs, flat, exact=False)
+        if not self.config.single_branch_attention:
+            attended = attended + segment_sum(outputs, flat, exact=False) / self.config.token_slots
         return self._utterance_vector(attended, final, inputs.sentiment)
 
     def _utterance_vector(

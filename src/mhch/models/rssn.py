@@ -45,6 +45,7 @@ from mhch.models.base import (
     satisfaction_nll,
 )
 from mhch.models.encoders import PackedBiLSTM, dropout_real
+from mhch.models.flat import FlatTokens, segment_max, segment_sum
 from mhch.models.layers import (
     check_id_range,
     init_embedding,
@@ -75,8 +76,9 @@ class RSSNConfig(ModelConfig):
     eta_s: float = Field(0.3, ge=0.0)  # satisfaction loss weight
     sentiment_loss_weight: float = Field(0.0, ge=0.0)  # docs/design/rssn.md D12 option; the original has none
     word_attention_mask: bool = False  # docs/design/rssn.md D9 option: softmax over real tokens only
-    # how training keeps the token BiLSTM off padding (mhch.models.encoders.PackedBiLSTM)
-    encoder_training_layout: Literal["bucketed", "packed"] = "bucketed"
+    # how training keeps the token BiLSTM off padding (mhch.models.encoders.PackedBiLSTM); eval
+    # always runs packed. "fused"/"flat" are CPU layouts (elsewhere they run as "bucketed").
+    encoder_training_layout: Literal["fused", "flat", "bucketed", "packed"] = "fused"
     # "cem": CEM.py's 640-d vector (FusedUtteranceHead, docs/design/cem.md §3.1), also on plain RSSN
     utterance_vector: Literal["rssn", "cem"] = "rssn"
     mode: Literal["faithful", "causal"] = "faithful"
@@ -144,6 +146,24 @@ class WordAttention(nn.Module):
         denominator = _sum_in_order(expo, dim=1) + pad_mass
         weights = expo / denominator.masked_fill(denominator == 0, 1.0)[:, None]
         return self.pool(weights, outputs)
+
+    def forward_flat(self, outputs: torch.Tensor, flat: FlatTokens, token_slots: int) -> torch.Tensor:
+        """:meth:`forward` on flat encoder outputs [n, D] -> [N, D]; the sums are the same
+        front-to-back float64 sums (:func:`mhch.models.flat.segment_sum`)."""
+        logits = torch.tanh(outputs @ self.weight + self.bias) @ self.context  # [n]
+        top = segment_max(logits, flat)
+        if self.masked:
+            top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+            pad_mass = torch.zeros_like(top)
+        else:
+            pad_logit = torch.tanh(self.bias) @ self.context
+            top = torch.maximum(top, pad_logit)
+            pad_mass = (token_slots - flat.lengths).to(logits.dtype) * torch.exp(pad_logit - top)
+        top = top.detach()
+        expo = torch.exp(logits - top[flat.row])
+        denominator = segment_sum(expo, flat) + pad_mass
+        weights = expo / denominator.masked_fill(denominator == 0, 1.0)[flat.row]
+        return segment_sum(weights[:, None] * outputs, flat)
 
 
 class FusedUtteranceHead(nn.Linear):
@@ -372,6 +392,15 @@ class RSSN(MHCHModel):
         attended = self.word_attention(outputs, lengths, self.config.token_slots)
         return torch.cat([attended, final], dim=-1)
 
+    def _encode_tokens_flat(self, token_ids: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """:meth:`_encode_tokens` on the flat token layout (training, ``encoder_training_layout``
+        "fused"/"flat"): the same draws and numbers up to rounding, no [N, L, D] grid."""
+        flat = FlatTokens.from_lengths(lengths, token_ids.shape[1])
+        embedded = self.embedding_dropout(self.embedding(token_ids[flat.valid]))
+        outputs, final = self.token_encoder.forward_flat(embedded, flat)
+        attended = self.word_attention.forward_flat(outputs, flat, self.config.token_slots)
+        return torch.cat([attended, final], dim=-1)
+
     def _finish_utterances(self, vectors: torch.Tensor) -> torch.Tensor:
         """[a; s] -> utterance vector u (RSSN) or [tanh(Dense([a; s])); a; s] (CEM's head), dropped
         out. Applied to the slot grid: with CEM's head a padded slot becomes [tanh(b); 0], as in CEM.py."""
@@ -382,7 +411,12 @@ class RSSN(MHCHModel):
     def _utterance_grid(self, batch: Batch) -> torch.Tensor:
         """Utterance vectors on the fixed slot grid [B, S, d_u]; padded slots hold [a; s] = 0."""
         bsz, length = batch.mask.shape
-        flat = self._encode_tokens(batch.token_ids, batch.token_lengths)
+        encode = (
+            self._encode_tokens_flat
+            if self.token_encoder.uses_flat_layout(batch.token_ids.device)
+            else self._encode_tokens
+        )
+        flat = encode(batch.token_ids, batch.token_lengths)
         grid = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
         grid[:, :length][batch.mask] = flat
         return self._finish_utterances(grid)
