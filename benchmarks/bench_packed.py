@@ -130,6 +130,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--max-batches", type=int, default=None, help="cap the training epoch")
     parser.add_argument("--seed", type=int, default=0, help="weights, dropout and epoch order")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument(
+        "--layout",
+        default="bucketed",
+        help="the packed model's encoder_training_layout (default bucketed: the figures in "
+        "docs/benchmarks.md; benchmarks/bench_train.py compares the layouts)",
+    )
     args = parser.parse_args(argv)
     for name in ("repeats", "threads", "max_batches"):
         value = getattr(args, name)
@@ -202,11 +208,11 @@ def collate_batches(
 
 
 def build_pair(
-    spec: ModelSpec, info: DataInfo, seed: int
+    spec: ModelSpec, info: DataInfo, seed: int, layout: str = "bucketed"
 ) -> tuple[MHCHModel, MHCHModel, dict[str, torch.Tensor]]:
-    """The production model from the registry's builder and its padded reference twin
-    (mhch.models.reference) with the same weights."""
-    config = spec.config_cls()
+    """The production model from the registry's builder (training with ``layout``) and its
+    padded reference twin (mhch.models.reference) with the same weights."""
+    config = spec.config_cls(encoder_training_layout=layout)
     torch.manual_seed(seed)
     packed = spec.build(config, info)
     padded = padded_twin(packed)
@@ -306,7 +312,7 @@ def bench_model(
 ) -> ModelResult:
     spec = get_spec(model_name)
     dataset, source, split, info = prepare(model_name, data_dir, console)
-    packed, padded, initial = build_pair(spec, info, args.seed)
+    packed, padded, initial = build_pair(spec, info, args.seed, args.layout)
     truncation = packed.truncation
     data = collate_batches(dataset, source, split, spec, truncation, args)
     variants = {"packed": packed, "padded": padded}

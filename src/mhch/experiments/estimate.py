@@ -6,7 +6,9 @@ evaluated dialogue) + test dialogues x seconds per evaluated dialogue + a fixed 
 size), capped by max_steps_per_epoch. The two per-unit costs come from one of:
 
 - ``calibrated``: a few real training steps and evaluations of each distinct model setting,
-  timed here with one torch thread (what each worker gets);
+  timed here with one torch thread (what each worker gets), in this process's CPU time: on a
+  machine shared with other jobs the wall clock would time them too, while a worker that has
+  its core needs about its CPU time;
 - ``table``: :data:`STEP_SECONDS`, measured once per model family with :func:`calibrate` at
   the default dimensions on the project's shared 2-core x86 machine (torch 2.13, one
   thread); rough, and far too high for grids with smaller dimensions (the quick profile),
@@ -107,7 +109,7 @@ def table_cost(config: RunConfig) -> UnitCost | None:
 
 def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCost, SplitSizes]:
     """Time ``steps`` real training steps (after one warm-up step) and the evaluation of a
-    few validation dialogues, in this process with one torch thread."""
+    few validation dialogues, in this process with one torch thread (CPU time)."""
     import torch
 
     from mhch.catalog import build_model
@@ -130,17 +132,17 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
         for i, batch in enumerate(iterate_batches(train, config.batch_size or 32, truncation)):
             if i > steps:
                 break
-            started = time.perf_counter()
+            started = time.process_time()
             loss = model.loss(model(batch), batch).total
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             if i > 0:  # the first step pays one-off allocation costs
-                times.append(time.perf_counter() - started)
+                times.append(time.process_time() - started)
         sample = list(data.split.validation)[:16]
-        started = time.perf_counter()
+        started = time.process_time()
         evaluate(model, sample, truncation, config.threshold)
-        eval_seconds = (time.perf_counter() - started) / max(1, len(sample))
+        eval_seconds = (time.process_time() - started) / max(1, len(sample))
     finally:
         torch.set_num_threads(threads)
     step = sum(times) / len(times) if times else 0.0
@@ -192,7 +194,7 @@ def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True
         out.append(RunEstimate(run=run, epochs=epochs, steps_per_epoch=steps, seconds=seconds))
     source = (
         f"calibrated: {CALIBRATION_STEPS} timed training steps and 16 evaluated dialogues per model setting, "
-        "on this machine with one torch thread"
+        "on this machine with one torch thread, in CPU time"
         if calibrated
         else "table: seconds per step measured once per model family at the default dimensions "
         "(rough; too high for smaller dimensions)"
