@@ -25,11 +25,13 @@ from dataclasses import dataclass, field
 from mhch.experiments.grid import GridRun
 from mhch.training.config import RunConfig
 
-# Seconds per training step at the default dims and batch size, per model family, and the
-# batch size they were measured at (cost is taken as proportional to the batch size).
+# Seconds per training step at the default dims, per model family, and the batch size they were
+# measured at (cost is taken as proportional to the batch size): CPU seconds of a fold-0 epoch
+# with the default "fused" training layout / its 16 steps at batch 32 (benchmarks/bench_train.py,
+# docs/benchmarks.md, issue 11; with "bucketed" they were 1.5 s for RSSN and 0.9 s for DAMI).
 STEP_SECONDS: dict[str, tuple[float, int]] = {
-    "rssn": (2.6, 32),  # 10.6 s at RSSN's batch of 128; CEM-RSSN measured 2.4 s at 32
-    "dami": (6.0, 128),
+    "rssn": (0.45, 32),
+    "dami": (0.5, 32),
     "logreg": (0.006, 32),
 }
 EVAL_FRACTION = 0.25  # evaluating a dialogue costs about this share of training on it (no backward)
