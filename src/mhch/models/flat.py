@@ -64,10 +64,3 @@ def segment_max(x: torch.Tensor, flat: FlatTokens) -> torch.Tensor:
     word attention lets gradient through the shift of its padding term, so this must too)."""
     out = x.new_full((flat.n_rows,), -torch.inf)
     return out.scatter_reduce(0, flat.row, x, reduce="amax", include_self=True)
-
-
-def scatter_rows(values: torch.Tensor, flat: FlatTokens) -> torch.Tensor:
-    """Flat per-token values [n] back onto the grid [N, L], zero at padding."""
-    out = values.new_zeros(flat.valid.shape)
-    out[flat.valid] = values
-    return out
