@@ -17,6 +17,7 @@ by rounding only (tests/models/test_flat.py; docs/benchmarks.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -95,14 +96,14 @@ def _forward_steps(
 
 class _Recurrence(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, gates_in: torch.Tensor, w_hh: torch.Tensor, plan: PackedPlan):  # type: ignore[override]
+    def forward(ctx: Any, gates_in: torch.Tensor, w_hh: torch.Tensor, plan: PackedPlan) -> torch.Tensor:
         out, acts, cells, tanh_cells = _forward_steps(gates_in, w_hh.transpose(1, 2), plan)
         ctx.plan = plan
         ctx.save_for_backward(w_hh, out, acts, cells, tanh_cells)
         return out
 
     @staticmethod
-    def backward(ctx, d_out: torch.Tensor):  # type: ignore[override]
+    def backward(ctx: Any, d_out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
         w_hh, out, acts, cells, tanh_cells = ctx.saved_tensors
         plan: PackedPlan = ctx.plan
         k, n, hidden = out.shape
@@ -167,10 +168,11 @@ def fused_lstm_pair(
             fw_in.new_zeros(0, forward_rnn.hidden_size),
             zeros,
         )
-    rnns = (forward_rnn, backward_rnn)
-    w_ih = torch.stack([r.weight_ih_l0 for r in rnns])  # [2, 4H, D]
-    w_hh = torch.stack([r.weight_hh_l0 for r in rnns])  # [2, 4H, H]
-    bias = torch.stack([r.bias_ih_l0 + r.bias_hh_l0 for r in rnns])  # [2, 4H]
+    # nn.LSTM's per-layer attributes are untyped (Tensor | Module to mypy): take them as tensors
+    params = [cast(list[torch.Tensor], r._flat_weights) for r in (forward_rnn, backward_rnn)]
+    w_ih = torch.stack([p[0] for p in params])  # [2, 4H, D]  (weight_ih_l0)
+    w_hh = torch.stack([p[1] for p in params])  # [2, 4H, H]  (weight_hh_l0)
+    bias = torch.stack([p[2] + p[3] for p in params])  # [2, 4H]  (bias_ih_l0 + bias_hh_l0)
     x = torch.stack([fw_in[plan.order], bw_in[plan.order]])  # [2, n, D] packed order
     gates_in = torch.baddbmm(bias[:, None, :], x, w_ih.transpose(1, 2))
     if torch.is_grad_enabled() and (gates_in.requires_grad or w_hh.requires_grad):
