@@ -107,3 +107,66 @@ def test_threshold_command_waits_for_no_training(dami_causal_dir: Path) -> None:
         result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "f1"])
     assert result.exit_code == 2 and "being written by another mhch run" in result.output
     assert not (dami_causal_dir / THRESHOLD).exists()
+
+
+def test_evaluate_predict_and_service_share_one_predictions_schema(
+    dami_causal_dir: Path, tmp_path: Path
+) -> None:
+    """`evaluate --predictions`, `predict` and the service's decisions: same keys, same values
+    (docs/serving.md "Predictions schema")."""
+    from mhch.serving.app import create_app
+    from mhch.serving.schemas import DecisionOut
+    from mhch.training.data import split_part_for_run
+
+    run = load_run(dami_causal_dir)
+    evaluated = tmp_path / "evaluated.jsonl"
+    result = runner.invoke(
+        app, ["evaluate", str(dami_causal_dir), "--split", "test", "--predictions", str(evaluated)]
+    )
+    assert result.exit_code == 0, result.output
+    eval_rows = [json.loads(line) for line in evaluated.read_text(encoding="utf-8").splitlines()]
+
+    # The same test dialogues, as a raw input file for `mhch predict`.
+    test_part = split_part_for_run(run.config, run.vocab, "test", None, None)
+    ids = {d.id for d in test_part}
+    raw = [
+        line
+        for line in FIXTURE.read_text(encoding="utf-8").splitlines()
+        if json.loads(line)["sessionID"] in ids
+    ]
+    assert len(raw) == len(ids) > 0
+    (tmp_path / "test.jsonl").write_text("\n".join(raw) + "\n", encoding="utf-8")
+    predicted = tmp_path / "predicted.jsonl"
+    result = runner.invoke(
+        app, ["predict", str(dami_causal_dir), str(tmp_path / "test.jsonl"), "--out", str(predicted)]
+    )
+    assert result.exit_code == 0, result.output
+    pred_rows = [json.loads(line) for line in predicted.read_text(encoding="utf-8").splitlines()]
+
+    assert {k for r in eval_rows for k in r} == {k for r in pred_rows for k in r}
+    assert set(DecisionOut.model_fields) <= set(eval_rows[0])
+    by_key = {(r["dialogue_id"], r["index"]): r for r in pred_rows}
+    for row in eval_rows:
+        other = by_key[(row["dialogue_id"], row["index"])]
+        assert row["transfer_probability"] == pytest.approx(other["transfer_probability"], abs=1e-6)
+        assert {k: v for k, v in row.items() if k != "transfer_probability"} == {
+            k: v for k, v in other.items() if k != "transfer_probability"
+        }
+
+    # The service's /score decisions carry the same fields and values.
+    with (
+        LiveServer(create_app(HandoffPredictor(dami_causal_dir))) as server,
+        httpx.Client(base_url=server.url) as client,
+    ):
+        dialogue = next(d for d in load_dataset(FIXTURE).parts["all"] if d.id in ids)
+        body = {"utterances": [{"role": u.role.value, "text": u.text} for u in dialogue.utterances]}
+        answer = client.post("/score", json=body)
+        assert answer.status_code == 200, answer.text
+        served = answer.json()["decisions"]
+    assert len(served) == len(dialogue.utterances)
+    for decision in served:
+        row = by_key[(dialogue.id, decision["index"])]
+        assert decision["transfer_probability"] == pytest.approx(row["transfer_probability"], abs=1e-6)
+        assert {k: v for k, v in decision.items() if k != "transfer_probability"} == {
+            k: row[k] for k in decision if k != "transfer_probability"
+        }

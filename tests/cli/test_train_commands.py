@@ -99,7 +99,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tiny_jsonl: Path, tmp_pa
     assert evaluated == {k: v for k, v in resumed_metrics.items() if k in evaluated}
     rows = [json.loads(line) for line in pred_file.read_text().splitlines()]
     assert len(rows) == evaluated["n_utterances"]
-    assert {r["decision"] for r in rows} <= {"normal", "transferable"}
+    assert all(isinstance(r["transfer"], bool) and r["scored"] for r in rows)
 
     table = runner.invoke(app, ["evaluate", str(run_dir), "--split", "validation"])
     assert table.exit_code == 0 and "validation metrics" in table.output and "macro_f1" in table.output

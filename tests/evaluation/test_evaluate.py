@@ -97,21 +97,19 @@ def test_write_predictions_rows(tmp_path: Path) -> None:
     path = tmp_path / "out" / "pred.jsonl"
     assert write_predictions(preds, path, threshold=0.25) == 5
     rows = [json.loads(line) for line in path.read_text().splitlines()]
+    # The predictions schema shared with `mhch predict` and the service.
     assert rows[0] == {
         "dialogue_id": "d0",
+        "scored": True,
         "index": 0,
         "role": "customer",
+        "transfer_probability": pytest.approx(0.8),
+        "transfer": True,
+        "threshold": 0.25,
+        "user_state": None,
         "label": "transferable",
-        "probability": pytest.approx(0.8),
-        "decision": "transferable",
     }
-    assert [r["decision"] for r in rows] == [
-        "transferable",
-        "normal",
-        "transferable",
-        "transferable",
-        "normal",
-    ]
+    assert [r["transfer"] for r in rows] == [True, False, True, True, False]
     assert [p.name for p in path.parent.iterdir()] == ["pred.jsonl"]  # no temp file left
 
 

@@ -17,7 +17,7 @@ import torch
 
 from mhch.atomic import write_lines_atomic
 from mhch.data.batching import NO_TRUNCATION, Truncation, iterate_batches
-from mhch.data.schema import Dialogue, Role
+from mhch.data.schema import Dialogue, Handoff, Role
 from mhch.evaluation.metrics import handoff_metrics, satisfaction_metrics, sentiment_metrics
 from mhch.models.base import MHCHModel
 
@@ -34,6 +34,7 @@ class DialoguePrediction:
     sentiment_probs: list[list[float]] | None  # [n, 3] where the model predicts local sentiment
     satisfaction: int | None  # gold dialogue satisfaction
     satisfaction_probs: list[float] | None  # [3] where the model predicts satisfaction
+    user_states: list[list[float]] | None = None  # CEM models: extras["user_state"] per utterance
 
 
 def _device_of(model: torch.nn.Module) -> torch.device:
@@ -66,6 +67,8 @@ def predict(
                 senti = None if senti is None else senti.detach().cpu().double().numpy()
                 satis = output.satisfaction_probs
                 satis = None if satis is None else satis.detach().cpu().double().numpy()
+                states = output.extras.get("user_state")
+                states = None if states is None else states.detach().cpu().double().numpy()
                 lengths = batch.dialogue_lengths.tolist()
                 for b, n in enumerate(lengths):
                     d = dialogues[start + b]
@@ -82,6 +85,7 @@ def predict(
                             sentiment_probs=None if senti is None else senti[b, :n].tolist(),
                             satisfaction=None if d.satisfaction is None else int(d.satisfaction),
                             satisfaction_probs=None if satis is None else satis[b].tolist(),
+                            user_states=None if states is None else states[b, :n].tolist(),
                         )
                     )
                 start += len(lengths)
@@ -135,17 +139,23 @@ def evaluate(
 
 
 def prediction_rows(preds: Sequence[DialoguePrediction], threshold: float = 0.5) -> list[dict[str, Any]]:
+    """One row per scored utterance, in the predictions schema shared with ``mhch predict``
+    and the service (docs/serving.md "Predictions schema"): ``transfer`` is
+    ``transfer_probability > threshold``."""
     rows = []
     for p in preds:
         for i, (role, label, prob) in enumerate(zip(p.roles, p.labels, p.transfer_probs, strict=True)):
             rows.append(
                 {
                     "dialogue_id": p.id,
+                    "scored": True,
                     "index": i,
                     "role": role.value,
-                    "label": None if label is None else ("transferable" if label == 1 else "normal"),
-                    "probability": prob,
-                    "decision": "transferable" if prob > threshold else "normal",
+                    "transfer_probability": prob,
+                    "transfer": prob > threshold,
+                    "threshold": threshold,
+                    "user_state": None if p.user_states is None else p.user_states[i],
+                    "label": None if label is None else Handoff(label).name.lower(),
                 }
             )
     return rows
