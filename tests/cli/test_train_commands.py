@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -39,6 +40,20 @@ def _cli(args: list[str], cwd: Path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         text=True,
     )
+
+
+def test_train_without_a_terminal_prints_one_line_per_epoch(tiny_jsonl: Path, tmp_path: Path) -> None:
+    args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "3", "--batch-size", "8",
+            "--lr", "0.5", "--out", str(tmp_path / "run")]  # fmt: skip
+    proc = _cli(args, tmp_path)  # stdout is a pipe, as under `> log`, nohup or CI
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    epochs = [line for line in out.splitlines() if line.startswith("epoch ")]
+    pattern = r"epoch (\d)/3  loss \d+\.\d{4}  val \S+ \d\.\d{4} \(best \d\.\d{4}\)  \d+\.\d s"
+    assert [re.fullmatch(pattern, line).group(1) for line in epochs] == ["1", "2", "3"], out  # type: ignore[union-attr]
+    quiet = _cli([*args[:-1], str(tmp_path / "quiet"), "--no-progress"], tmp_path)
+    out, _ = quiet.communicate(timeout=120)
+    assert quiet.returncode == 0 and not [line for line in out.splitlines() if line.startswith("epoch ")]
 
 
 def _lines(path: Path) -> int:

@@ -63,6 +63,12 @@ def local_out(grid_file: Path) -> Path:
     out = grid_file.parent / "local"
     output = _reproduce(grid_file, out)
     assert "4 runs: 0 were already complete, 4 ran here, 0 failed" in output
+    # CliRunner's stdout is no terminal: one plain progress line per finished run.
+    finished = [line for line in output.splitlines() if line.startswith("run ") and " done in " in line]
+    assert len(finished) == 4 and {line.split()[1] for line in finished} == {
+        run.name for run in (out / "runs").iterdir()
+    }
+    assert finished[-1].split(" | ")[1] == "done 4/4"
     return out
 
 

@@ -63,6 +63,27 @@ def test_progress_counts_done_running_left() -> None:
     assert progress.status_line().startswith("done 2/5 (1 already complete) | running 1 | left 2")
 
 
+def test_progress_prints_one_plain_line_per_finished_run(capsys: pytest.CaptureFixture[str]) -> None:
+    from mhch.experiments.executors import RunResult
+
+    jobs = _jobs(Path("/x"), [0, 1])
+    progress = GridProgress(total=2, skipped=0, jobs=1, plain_lines=True)
+    progress.on_update(RunEvent("started", jobs[0]))
+    progress.on_update(RunEvent("done", jobs[0], RunResult(jobs[0], "done", seconds=65.0)))
+    progress.on_update(RunEvent("started", jobs[1]))
+    progress.on_update(RunEvent("failed", jobs[1], RunResult(jobs[1], "failed", error="boom")))
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2  # "started" events print nothing
+    assert lines[0].startswith(f"run {jobs[0].run_dir.name} done in 1:05 | done 1/2 | running 0 | left 1")
+    assert lines[1].startswith(
+        f"run {jobs[1].run_dir.name} failed | done 1/2 | running 0 | left 0 | failed 1"
+    )
+    # Without a display (the library default) nothing is printed.
+    quiet = GridProgress(total=1, skipped=0, jobs=1)
+    quiet.on_update(RunEvent("done", jobs[0], RunResult(jobs[0], "done", seconds=1.0)))
+    assert capsys.readouterr().out == ""
+
+
 def test_an_interrupted_grid_resumes_with_the_runs_not_complete(tmp_path: Path) -> None:
     spec = parse_grid('[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1, 2]\n', "g.toml")
     out = tmp_path / "out"

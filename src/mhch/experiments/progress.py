@@ -1,8 +1,10 @@
 """One live progress display for a whole grid: runs done / running / left, elapsed time and
-an estimate of the time remaining (from the runs finished so far in this session)."""
+an estimate of the time remaining (from the runs finished so far in this session). Where
+stdout is not a terminal (a log file, nohup, CI), one plain line per finished run instead."""
 
 from __future__ import annotations
 
+import sys
 import time
 from types import TracebackType
 
@@ -29,7 +31,14 @@ class GridProgress:
     """Receives executor events (``on_update``) and shows them; also usable without a display
     (``console=None``) to keep the counts, which the tests read."""
 
-    def __init__(self, total: int, skipped: int, jobs: int, console: Console | None = None) -> None:
+    def __init__(
+        self,
+        total: int,
+        skipped: int,
+        jobs: int,
+        console: Console | None = None,
+        plain_lines: bool | None = None,
+    ) -> None:
         self.total = total
         self.skipped = skipped  # complete before this session: counted as done
         self.jobs = max(1, jobs)
@@ -41,6 +50,10 @@ class GridProgress:
         self._console = console
         self._progress: Progress | None = None
         self._task: TaskID | None = None
+        # Default: plain lines where a display was asked for but stdout is not a terminal.
+        self.plain_lines = (
+            (console is not None and not sys.stdout.isatty()) if plain_lines is None else plain_lines
+        )
 
     @property
     def left(self) -> int:
@@ -81,7 +94,18 @@ class GridProgress:
                 if self._console is not None and event.result is not None and event.job is not None:
                     name, error = event.job.run_dir.name, escape(event.result.error or "")
                     self._console.print(f"[red]run {name} failed:[/red] {error}")
+            if self.plain_lines:
+                print(self._finished_line(event), flush=True)
         self._refresh()
+
+    def _finished_line(self, event: RunEvent) -> str:
+        name = "?" if event.job is None else event.job.run_dir.name
+        if event.kind == "done":
+            took = "" if event.result is None else f" in {format_duration(event.result.seconds)}"
+            head = f"run {name} done{took}"
+        else:
+            head = f"run {name} failed"
+        return f"{head} | {self.status_line()}"
 
     def _refresh(self) -> None:
         if self._progress is not None and self._task is not None:

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -371,16 +372,22 @@ def _train_epoch(
 
 @dataclass(frozen=True)
 class _Bar:
-    """The progress bar's task for the epochs of one run."""
+    """The progress bar's task for the epochs of one run; with ``lines``, also one plain line
+    per epoch on stdout (for a log file, nohup or CI, where the bar shows nothing)."""
 
     progress: Progress
     task: TaskID
+    lines: bool = False
 
     def step(self, mean_loss: float) -> None:
         self.progress.update(self.task, advance=1, loss=f"loss {mean_loss:.4f}")
 
     def show(self, val: str) -> None:
         self.progress.update(self.task, val=val)
+
+    def epoch_done(self, line: str) -> None:
+        if self.lines:
+            print(line, flush=True)
 
 
 def _save_epoch(run: _Run, epoch: int, record: dict[str, Any], is_best: bool) -> None:
@@ -439,7 +446,11 @@ def _run_epoch(run: _Run, train: Sequence[Dialogue], epoch: int, steps: int, bar
     )
     run.history.append(record)
     _save_epoch(run, epoch, record, is_best)
-    bar.show(f"val {run.selection_metric} {value:.4f} (best {run.selection.value:.4f})")
+    val = f"val {run.selection_metric} {value:.4f} (best {run.selection.value:.4f})"
+    bar.show(val)
+    bar.epoch_done(
+        f"epoch {epoch}/{config.epochs}  loss {record['train_loss']:.4f}  {val}  {record['seconds']:.1f} s"
+    )
 
 
 def _run_epochs(run: _Run, progress: bool) -> None:
@@ -451,7 +462,8 @@ def _run_epochs(run: _Run, progress: bool) -> None:
     if config.max_steps_per_epoch is not None:
         steps = min(steps, config.max_steps_per_epoch)
     with _progress(progress) as progress_bar:
-        bar = _Bar(progress_bar, progress_bar.add_task("training", total=steps, loss="", val=""))
+        task = progress_bar.add_task("training", total=steps, loss="", val="")
+        bar = _Bar(progress_bar, task, lines=progress and not sys.stdout.isatty())
         for epoch in range(run.completed_epochs + 1, config.epochs + 1):
             _run_epoch(run, train, epoch, steps, bar)
 
