@@ -119,3 +119,20 @@ def test_sqrt_weighted_nll_on_a_normal_label_peaks_at_e_minus_two() -> None:
     assert loss(peak) == pytest.approx(2 / math.e, rel=1e-5)
     assert loss(peak) > loss(peak * 0.8) and loss(peak) > loss(peak * 1.2)
     assert loss(1e-6) < loss(0.5)  # a confidently wrong prediction costs less than an unsure one
+
+
+def test_transfer_weight_scales_only_the_transferable_terms() -> None:
+    from mhch.models.base import handoff_nll
+
+    batch = _batch()  # transferable: dialogue 0, utterances 1 and 2
+    probs = _probs([[0.1, 0.6, 0.9], [0.2, 0.3, 0.99]])
+    for loss in (handoff_nll, sqrt_weighted_nll):
+        plain = loss(probs, batch).item()
+        assert loss(probs, batch, None).item() == plain == pytest.approx(loss(probs, batch, 1.0).item())
+        # only dialogue 0's two transferable terms grow: (3 - 1) x their share of the mean
+        probs_d0 = _probs([[0.1, 0.6, 0.9]])
+        d0 = collate([dialogue("x", [("c", [1], 0), ("c", [2], 1), ("a", [3], 1)])])
+        normal_only = collate([dialogue("x", [("c", [1], 0)])])
+        transfer_share = 3 * loss(probs_d0, d0).item() - loss(probs_d0[:, :1], normal_only).item()
+        expected = plain + (3.0 - 1.0) * transfer_share / 3 / 2
+        assert loss(probs, batch, 3.0).item() == pytest.approx(expected, rel=1e-5)

@@ -170,3 +170,17 @@ def test_evaluate_predict_and_service_share_one_predictions_schema(
         assert {k: v for k, v in decision.items() if k != "transfer_probability"} == {
             k: row[k] for k in decision if k != "transfer_probability"
         }
+
+
+def test_threshold_command_warns_when_even_its_choice_is_degenerate(
+    dami_causal_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mhch.serving.threshold as threshold_module
+    from mhch.serving.threshold import ThresholdChoice
+
+    metrics = {"f1": 0.0, "precision": 0.0, "recall": 0.0, "ic": 0.0}
+    choice = ThresholdChoice(1.0, "f1", None, metrics, 10, 1, degenerate="never_transfers")
+    monkeypatch.setattr(threshold_module, "calibrate_run", lambda *a, **kw: choice)
+    result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "f1"])
+    assert result.exit_code == 0, result.output
+    assert "marks no validation utterance transferable (never_transfers)" in result.output

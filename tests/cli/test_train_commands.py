@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
@@ -202,3 +203,39 @@ def test_one_writer_per_run_directory(tiny_jsonl: Path, tmp_path: Path) -> None:
     # The loser's command, run again later, is told the directory holds another run.
     again = CliRunner().invoke(app, _long_args(tiny_jsonl, run_dir, loser))
     assert again.exit_code == 2 and "different config" in again.output and "seed" in again.output
+
+
+def test_a_model_that_never_transfers_is_warned_about(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """lr 0 keeps logreg at p = 0.5, never > 0.5: train, evaluate and serve say so and point to
+    `mhch threshold`; a model that does transfer gets no warning."""
+    import uvicorn
+
+    runner = CliRunner()
+    run_dir = tmp_path / "flat"
+    args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "1", "--lr", "0",
+            "--out", str(run_dir), "--no-progress"]  # fmt: skip
+    trained = runner.invoke(app, args)
+    assert trained.exit_code == 0, trained.output
+    expected = "marks no utterance transferable on the validation split at threshold 0.5 (never_transfers)"
+    assert expected in trained.output and f"mhch threshold {run_dir} --target f1" in trained.output
+    assert json.loads((run_dir / "metrics.json").read_text())["validation_degenerate"] == "never_transfers"
+
+    evaluated = runner.invoke(app, ["evaluate", str(run_dir), "--json"])
+    assert evaluated.exit_code == 0 and "on the test split" in evaluated.output
+    assert json.loads(evaluated.stdout)["degenerate"] == "never_transfers"
+
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)
+    served = runner.invoke(app, ["serve", str(run_dir)])
+    assert served.exit_code == 0 and expected in served.output
+    # Another threshold than the recorded one: nothing is known about it, nothing is said.
+    other = runner.invoke(app, ["serve", str(run_dir), "--threshold", "0.3"])
+    assert other.exit_code == 0 and "warning" not in other.output
+
+    good = tmp_path / "good"
+    good_args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "3",
+                 "--batch-size", "8", "--lr", "0.5", "--out", str(good), "--no-progress"]  # fmt: skip
+    ok = runner.invoke(app, good_args)
+    assert ok.exit_code == 0 and "warning" not in ok.output
+    assert "warning" not in runner.invoke(app, ["evaluate", str(good)]).output

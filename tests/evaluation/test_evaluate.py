@@ -119,3 +119,14 @@ def test_predict_runs_on_generated_dialogues() -> None:
     preds = predict(model, dialogues, batch_size=3)
     assert [len(p.transfer_probs) for p in preds] == [len(d) for d in dialogues]
     assert all(p == pytest.approx(0.5) for pr in preds for p in pr.transfer_probs)  # zero init
+
+
+def test_degenerate_names_a_model_that_never_or_always_transfers() -> None:
+    from mhch.evaluation.evaluate import degenerate
+
+    preds = predict(_FixedModel(), _eval_dialogues()[:2])
+    probs = [p for pred in preds for p in pred.transfer_probs]
+    assert degenerate(preds, max(probs)) == "never_transfers"  # p > threshold is strict
+    assert degenerate(preds, min(probs) - 1e-6) == "always_transfers"
+    assert degenerate(preds, (min(probs) + max(probs)) / 2) is None
+    assert degenerate([], 0.5) is None

@@ -123,6 +123,59 @@ def test_fallback_to_last_epoch_when_nothing_beats_zero(tiny_jsonl: Path, tmp_pa
     assert [r["selection_value"] for r in records] == [0.0, 0.0, 0.0]
     assert [r["is_best"] for r in records] == [False, False, True]
     assert metrics["selected_epoch"] == 3 and metrics["f1"] == 0.0
+    # ... and metrics.json says why: the model marks nothing transferable.
+    assert metrics["degenerate"] == metrics["validation_degenerate"] == "never_transfers"
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["degenerate"] == "never_transfers"
+    always = train_run(
+        _config(tiny_jsonl, lr=0.0, threshold=0.0, epochs=1), tmp_path / "always", progress=False
+    )
+    assert always["degenerate"] == always["validation_degenerate"] == "always_transfers"
+
+
+def test_a_model_that_separates_the_classes_is_not_degenerate(tiny_jsonl: Path, tmp_path: Path) -> None:
+    metrics = train_run(_config(tiny_jsonl), tmp_path / "run", progress=False)
+    assert metrics["f1"] > 0 and metrics["degenerate"] is None and metrics["validation_degenerate"] is None
+
+
+def test_handoff_class_weight_reaches_the_loss_and_is_off_by_default(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen: list[float | None] = []
+    real_loss = LogisticRegression.loss
+
+    def recording_loss(self, output, batch):  # type: ignore[no-untyped-def]
+        seen.append(self.handoff_class_weight)
+        return real_loss(self, output, batch)
+
+    monkeypatch.setattr(LogisticRegression, "loss", recording_loss)
+    plain = train_run(_config(tiny_jsonl, epochs=1), tmp_path / "plain", progress=False)
+    assert set(seen) == {None}
+    seen.clear()
+    weighted = train_run(
+        _config(tiny_jsonl, epochs=1, handoff_class_weight=5.0), tmp_path / "w", progress=False
+    )
+    assert set(seen) == {5.0} and weighted != plain
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["handoff_class_weight"] == 5.0
+    with pytest.raises(ValueError, match="handoff_class_weight must be a finite number > 0"):
+        _config(tiny_jsonl, handoff_class_weight=0.0)
+
+
+def test_a_run_saved_before_a_new_config_field_still_resumes(tiny_jsonl: Path, tmp_path: Path) -> None:
+    """A config.json written before handoff_class_weight existed lacks the key; that is its
+    default None, not a different config."""
+    from mhch.training.checkpoint import load_checkpoint, save_checkpoint
+
+    config = _config(tiny_jsonl, epochs=2)
+    run_dir = tmp_path / "old"
+    reference = train_run(config, run_dir, progress=False)
+    (run_dir / "metrics.json").unlink()  # stopped before its test pass
+    saved = json.loads((run_dir / "config.json").read_text())
+    del saved["handoff_class_weight"]
+    (run_dir / "config.json").write_text(json.dumps(saved))
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    del state["config"]["handoff_class_weight"]
+    save_checkpoint(run_dir / "checkpoint.pt", state)
+    assert train_run(config, run_dir, progress=False) == reference
 
 
 def test_resume_after_interruption_matches_uninterrupted(

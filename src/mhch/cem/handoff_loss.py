@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from mhch.data.batching import Batch
-from mhch.models.base import LOG_EPS, dialogue_mean, handoff_nll
+from mhch.models.base import LOG_EPS, dialogue_mean, handoff_nll, transfer_weighted
 
 SQRT_FLOOR = 1e-12  # docs/design/cem.md D6: sqrt(clamp(x, 1e-12)); sqrt at 0 gives 0 * inf = NaN in backward
 
@@ -15,7 +15,9 @@ def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     return torch.sqrt(x.clamp(min=SQRT_FLOOR))
 
 
-def sqrt_weighted_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
+def sqrt_weighted_nll(
+    probs: torch.Tensor, batch: Batch, transfer_weight: float | None = None
+) -> torch.Tensor:
     """The code's loss (docs/design/cem.md §5.2), weights not detached:
     l_t = -[y0 * sqrt(1 - p~1) * log(p~0 + 1e-9) + y1 * sqrt(p~0) * log(p~1 + 1e-9)],
     averaged per dialogue over labelled utterances, then over dialogues."""
@@ -27,12 +29,15 @@ def sqrt_weighted_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
     per_utterance = -torch.where(is_transfer, transfer_term, normal_term)
     # Padded rows are arbitrary; keep them out of the sum even if they are not finite.
     per_utterance = torch.where(scored, per_utterance, torch.zeros_like(per_utterance))
-    return dialogue_mean(per_utterance, scored)
+    return dialogue_mean(transfer_weighted(per_utterance, batch, transfer_weight), scored)
 
 
-def handoff_loss(probs: torch.Tensor, batch: Batch, kind: str) -> torch.Tensor:
+def handoff_loss(
+    probs: torch.Tensor, batch: Batch, kind: str, transfer_weight: float | None = None
+) -> torch.Tensor:
+    """``transfer_weight``: RunConfig.handoff_class_weight (None: the paper's loss)."""
     if kind == "nll":
-        return handoff_nll(probs, batch)
+        return handoff_nll(probs, batch, transfer_weight)
     if kind == "sqrt_weighted":
-        return sqrt_weighted_nll(probs, batch)
+        return sqrt_weighted_nll(probs, batch, transfer_weight)
     raise ValueError(f"unknown handoff_loss {kind!r}; expected 'nll' or 'sqrt_weighted'")

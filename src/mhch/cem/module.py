@@ -149,7 +149,7 @@ class CEM(MHCHModel):
             total = pretrain + user_terms
             parts["cost_pretrain"] = float(pretrain.detach())
         else:
-            handoff = handoff_loss(probs, batch, s.handoff_loss)
+            handoff = handoff_loss(probs, batch, s.handoff_loss, self.handoff_class_weight)
             total = handoff + user_terms
             parts["handoff"] = float(handoff.detach())
             if s.uses_cost:

@@ -22,3 +22,8 @@ def fail(message: str) -> typer.Exit:
     return the ``typer.Exit`` for the caller to raise."""
     _stderr.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(EXIT_LIBRARY_ERROR)
+
+
+def warn(message: str) -> None:
+    """Print a warning line on stderr (verbatim, never read as markup); the command goes on."""
+    _stderr.print(f"[bold yellow]{escape(message)}[/]", highlight=False, soft_wrap=True)

@@ -5,11 +5,15 @@ the work is in :mod:`mhch.serving`. The commands are declared on this module's o
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.console import Console
 
-from mhch.cli.output import fail
+if TYPE_CHECKING:
+    from mhch.training.rundir import LoadedRun
+
+from mhch.cli.output import fail, warn
 
 commands = typer.Typer()
 
@@ -28,6 +32,23 @@ def _fail(err: BaseException) -> typer.Exit:
 def _check_threshold(threshold: float | None) -> None:
     if threshold is not None and not 0.0 <= threshold <= 1.0:
         raise ValueError(f"--threshold must be in [0, 1], got {threshold}")
+
+
+def _recorded_degenerate(run: LoadedRun, threshold: float) -> str | None:
+    """What the run's files say about the served threshold on validation, without data:
+    threshold.json's flag (mhch threshold) or metrics.json's (training), whichever was
+    recorded for this threshold; None when neither was (a --threshold of one's own)."""
+    from mhch.training.checkpoint import read_json
+    from mhch.training.rundir import THRESHOLD
+
+    path = run.run_dir / THRESHOLD
+    if path.exists():
+        record = read_json(path, "threshold file")
+        if isinstance(record, dict) and record.get("threshold") == threshold:
+            return record.get("degenerate")
+    if run.metrics is not None and threshold == run.config.threshold:
+        return run.metrics.get("validation_degenerate")
+    return None
 
 
 @commands.command("serve")
@@ -61,8 +82,13 @@ def serve(
         )
         limits = ServiceLimits(max_text_chars=max_text_chars, max_score_utterances=max_score_utterances)
         predictor.warm_up()
+        kind = _recorded_degenerate(predictor.run, predictor.threshold)
     except LIBRARY_ERRORS as err:
         raise _fail(err) from None
+    if kind in ("never_transfers", "always_transfers"):
+        from mhch.evaluation.evaluate import degenerate_warning
+
+        warn(degenerate_warning(kind, "the validation split", predictor.threshold, run))
     _err.print(
         f"serving {predictor.model_name} from {run} on http://{host}:{port} "
         f"(threshold {predictor.threshold:.4g})",
@@ -119,6 +145,17 @@ def threshold_command(
     except LIBRARY_ERRORS as err:
         raise _fail(err) from None
     m = choice.metrics
+    if choice.degenerate is not None:
+        what = (
+            "no validation utterance"
+            if choice.degenerate == "never_transfers"
+            else "every validation utterance"
+        )
+        warn(
+            f"warning: even the chosen threshold marks {what} transferable ({choice.degenerate}): the model "
+            "has not learnt to tell transfers apart; retrain (more epochs, or handoff_class_weight when "
+            "transfers are rare)"
+        )
     _out.print(
         f"threshold {choice.threshold:.6g} for {target} on {choice.n_utterances} validation utterances: "
         f"F1 {m['f1']:.4f}, precision {m['precision']:.4f}, recall {m['recall']:.4f}, IC {m['ic']:.4f}; "

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.output import EXIT_INTERRUPTED, fail
+from mhch.cli.output import EXIT_INTERRUPTED, fail, warn
 
 commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
 
@@ -144,6 +144,11 @@ def train(
     weight_decay: float | None = typer.Option(None, "--weight-decay", help="Coupled L2 (Adam weight_decay)."),
     max_steps: int | None = typer.Option(None, "--max-steps", help="At most this many steps per epoch."),
     threshold: float = typer.Option(0.5, "--threshold", help="Transferable iff p(transferable) > threshold."),
+    handoff_class_weight: float | None = typer.Option(
+        None,
+        "--handoff-class-weight",
+        help="Weight of transferable utterances in the handoff loss, for rare transfers (default: none).",
+    ),
     param: list[str] | None = typer.Option(
         None, "--param", help="Model hyperparameter key=value (JSON value), repeatable."
     ),
@@ -179,6 +184,7 @@ def train(
             weight_decay=weight_decay,
             max_steps_per_epoch=max_steps,
             threshold=threshold,
+            handoff_class_weight=handoff_class_weight,
             dami_shuffle_bug=dami_shuffle_bug,
             text=parse_params(text),
             device=device,
@@ -191,6 +197,11 @@ def train(
     except LIBRARY_ERRORS as err:
         raise _library_error(err) from None
     _out.print(metrics_table(metrics, f"test metrics — {run_dir}"))
+    kind = metrics.get("validation_degenerate")
+    if kind:
+        from mhch.evaluation.evaluate import degenerate_warning
+
+        warn(degenerate_warning(kind, "the validation split", threshold, run_dir))
 
 
 @commands.command("evaluate")
@@ -208,7 +219,13 @@ def evaluate_command(
     ),
 ) -> None:
     """Evaluate a trained run's selected weights on a split part."""
-    from mhch.evaluation.evaluate import metrics_from_predictions, predict, write_predictions
+    from mhch.evaluation.evaluate import (
+        degenerate,
+        degenerate_warning,
+        metrics_from_predictions,
+        predict,
+        write_predictions,
+    )
     from mhch.training.data import split_part_for_run
     from mhch.training.rundir import load_run
 
@@ -221,11 +238,14 @@ def evaluate_command(
             raise ValueError(f"--threshold must be in [0, 1], got {cut}")
         dialogues = split_part_for_run(loaded.config, loaded.vocab, split, data, data_dir)
         preds = predict(loaded.model, dialogues, loaded.truncation)
-        metrics = metrics_from_predictions(preds, cut)
+        metrics: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
+        metrics["degenerate"] = kind = degenerate(preds, cut)
         if predictions is not None:
             write_predictions(preds, predictions, cut)
     except LIBRARY_ERRORS as err:
         raise _library_error(err) from None
+    if kind is not None:
+        warn(degenerate_warning(kind, f"the {split} split", cut, run))
     if as_json:
         typer.echo(json.dumps(metrics, indent=2))
     else:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -125,6 +125,32 @@ def metrics_from_predictions(preds: Sequence[DialoguePrediction], threshold: flo
     if gold_sent:
         result.update(sentiment_metrics(gold_sent, np.array(prob_sent)))
     return result
+
+
+Degenerate = Literal["never_transfers", "always_transfers"]
+
+
+def degenerate(preds: Sequence[DialoguePrediction], threshold: float) -> Degenerate | None:
+    """``"never_transfers"`` when no scored utterance gets ``p > threshold`` (F1 is 0 however
+    good the accuracy looks: transfers are rare), ``"always_transfers"`` when every one does,
+    else None. Recorded in metrics.json as ``degenerate``."""
+    decisions = [p > threshold for pred in preds for p in pred.transfer_probs]
+    if not decisions:
+        return None
+    if not any(decisions):
+        return "never_transfers"
+    return "always_transfers" if all(decisions) else None
+
+
+def degenerate_warning(kind: str, where: str, threshold: float, run: Path | str | None = None) -> str:
+    """The one-line warning the CLI prints for a degenerate model, pointing to the fix."""
+    what = "no utterance" if kind == "never_transfers" else "every utterance"
+    command = f"mhch threshold {run if run is not None else 'RUN'} --target f1"
+    return (
+        f"warning: the model marks {what} transferable on {where} at threshold {threshold:.4g} "
+        f"({kind}); choose a threshold on validation data with `{command}`, or retrain with "
+        "handoff_class_weight set when transfers are rare"
+    )
 
 
 def evaluate(

@@ -55,12 +55,24 @@ def dialogue_mean(per_utterance: torch.Tensor, mask: torch.Tensor) -> torch.Tens
     return per_dialogue[has_any].mean()
 
 
-def handoff_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
-    """-log(p[gold] + 1e-9) averaged per dialogue then over the batch (DAMI and RSSN)."""
+def transfer_weighted(
+    per_utterance: torch.Tensor, batch: Batch, transfer_weight: float | None
+) -> torch.Tensor:
+    """``per_utterance`` with transferable utterances' terms times ``transfer_weight`` (None:
+    unchanged, the papers' loss). The dialogue mean still divides by the utterance count."""
+    if transfer_weight is None:
+        return per_utterance
+    weights = torch.where(batch.labels == 1, float(transfer_weight), 1.0).to(per_utterance.dtype)
+    return per_utterance * weights
+
+
+def handoff_nll(probs: torch.Tensor, batch: Batch, transfer_weight: float | None = None) -> torch.Tensor:
+    """-log(p[gold] + 1e-9) averaged per dialogue then over the batch (DAMI and RSSN);
+    ``transfer_weight`` scales the transferable utterances' terms (see :func:`transfer_weighted`)."""
     scored = batch.mask & (batch.labels != IGNORE)
     gold = batch.labels.clamp(min=0)
     p_gold = probs.gather(-1, gold.unsqueeze(-1)).squeeze(-1)
-    return dialogue_mean(-torch.log(p_gold + LOG_EPS), scored)
+    return dialogue_mean(transfer_weighted(-torch.log(p_gold + LOG_EPS), batch, transfer_weight), scored)
 
 
 def satisfaction_nll(probs: torch.Tensor, batch: Batch) -> torch.Tensor:
@@ -102,6 +114,9 @@ class MHCHModel(torch.nn.Module):
     """
 
     is_causal: bool = False
+    # Weight of transferable utterances in the handoff loss, for corpora where transfers are
+    # rare; set by the trainer from RunConfig.handoff_class_weight. None: the papers' loss.
+    handoff_class_weight: float | None = None
 
     @property
     def truncation(self) -> Truncation:
@@ -117,7 +132,7 @@ class MHCHModel(torch.nn.Module):
         raise NotImplementedError
 
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
-        h = handoff_nll(output.handoff_probs, batch)
+        h = handoff_nll(output.handoff_probs, batch, self.handoff_class_weight)
         return LossTerms(total=h, parts={"handoff": float(h.detach())})
 
 

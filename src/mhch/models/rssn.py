@@ -336,7 +336,7 @@ class RSSN(MHCHModel):
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
         # RSSN's forward always fills both (narrows the Optional fields for the type checker).
         assert output.satisfaction_probs is not None and output.sentiment_probs is not None
-        handoff = handoff_nll(output.handoff_probs, batch)
+        handoff = handoff_nll(output.handoff_probs, batch, self.handoff_class_weight)
         satisfaction = satisfaction_nll(output.satisfaction_probs, batch)
         total = handoff + self.config.eta_s * satisfaction
         parts = {"handoff": float(handoff.detach()), "satisfaction": float(satisfaction.detach())}

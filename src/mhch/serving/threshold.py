@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import datetime as dt
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,6 +44,9 @@ class ThresholdChoice:
     metrics: dict[str, float]  # f1, precision, recall, ic at the chosen threshold
     n_utterances: int
     n_transferable: int
+    # "never_transfers" / "always_transfers" when even the chosen threshold marks no validation
+    # utterance, or every one, transferable (mhch.evaluation.evaluate.degenerate); else None
+    degenerate: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -170,7 +173,7 @@ def calibrate_run(
 ) -> ThresholdChoice:
     """Choose a threshold on the run's own validation split (same data, fold and text
     preparation as training, with the run's saved vocabulary) and record it."""
-    from mhch.evaluation.evaluate import predict
+    from mhch.evaluation.evaluate import degenerate, predict
     from mhch.training.data import split_part_for_run
     from mhch.training.rundir import load_run
 
@@ -186,5 +189,6 @@ def calibrate_run(
         target,
         value,
     )
+    choice = replace(choice, degenerate=degenerate(preds, choice.threshold))
     save_threshold(Path(run_dir), choice)
     return choice

@@ -6,6 +6,7 @@ that changes the result belongs here and nothing else does.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -29,6 +30,9 @@ class RunConfig(BaseModel):
     weight_decay: float | None = None
     max_steps_per_epoch: int | None = None  # tiny runs (tests, quick profile)
     threshold: float = 0.5
+    # Weight of transferable utterances in the handoff loss (> 0), for corpora where transfers
+    # are rare; None (the default) keeps the papers' unweighted loss.
+    handoff_class_weight: float | None = None
     dami_shuffle_bug: bool = (
         False  # docs/design/dami.md D13: reproduce the original's TF/sentiment mis-pairing
     )
@@ -47,6 +51,9 @@ class RunConfig(BaseModel):
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        weight = self.handoff_class_weight
+        if weight is not None and not (weight > 0 and math.isfinite(weight)):
+            raise ValueError(f"handoff_class_weight must be a finite number > 0, got {weight}")
         return self
 
     def training_defaults(self) -> TrainingDefaults:

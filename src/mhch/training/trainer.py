@@ -37,7 +37,7 @@ from mhch.atomic import append_json_line, remove_stale_temp_files, write_json_at
 from mhch.catalog import ModelConfig, build_model
 from mhch.data.batching import Truncation, iterate_batches
 from mhch.data.schema import Dialogue
-from mhch.evaluation.evaluate import evaluate
+from mhch.evaluation.evaluate import degenerate, evaluate, metrics_from_predictions, predict
 from mhch.models.base import MHCHModel
 from mhch.training.checkpoint import (
     load_checkpoint,
@@ -101,6 +101,12 @@ def _config_dict(config: RunConfig) -> dict[str, Any]:
     return _json_roundtrip(config.model_dump(mode="json"))
 
 
+def _added_since(saved: Any, wanted: dict[str, Any]) -> bool:
+    """``saved`` differs from ``wanted`` only by fields RunConfig gained after it was written,
+    at their default None (e.g. ``handoff_class_weight``): the same config."""
+    return isinstance(saved, dict) and all(saved.get(k) == wanted.get(k) for k in set(saved) | set(wanted))
+
+
 def check_saved_config(run_dir: Path, config: RunConfig) -> None:
     """Refuse to touch a run directory that holds a run with another config."""
     path = run_dir / CONFIG
@@ -108,7 +114,7 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
         return
     saved = read_json(path, "run config")
     wanted = _config_dict(config)
-    if saved == wanted:
+    if saved == wanted or _added_since(saved, wanted):
         return
     keys = sorted(set(saved) | set(wanted)) if isinstance(saved, dict) else sorted(wanted)
     diffs = [
@@ -272,7 +278,8 @@ def _resume(run: _Run) -> None:
             (run_dir / stale).unlink(missing_ok=True)
         return
     state = load_checkpoint(run_dir / CHECKPOINT)
-    if state.get("config", _config_dict(run.config)) != _config_dict(run.config):
+    wanted = _config_dict(run.config)
+    if not _added_since(state.get("config", wanted), wanted):
         raise RunConfigMismatch(
             f"{run_dir / CHECKPOINT} was written by a run with another config; "
             "refusing to resume it: choose another --out directory or delete this one"
@@ -296,6 +303,7 @@ def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
     _seed_everything(config.seed)
     data = prepare_data(config)
     model, model_config = build_model(config.model, config.model_params, data.data_info)
+    model.handoff_class_weight = config.handoff_class_weight  # read by the model's loss
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     _write_run_files(run_dir, config, data, model_config, model, defaults.selection_metric)
@@ -472,20 +480,29 @@ def _run_epochs(run: _Run, progress: bool) -> None:
 # Finishing
 
 
-def _finish(run: _Run) -> dict[str, float]:
-    """Test the selected weights and write metrics.json (which marks the run complete)."""
+def _finish(run: _Run) -> dict[str, Any]:
+    """Test the selected weights and write metrics.json (which marks the run complete).
+
+    ``degenerate`` (test) and ``validation_degenerate`` flag selected weights that mark no
+    utterance, or every one, transferable at the run's threshold (see
+    :func:`mhch.evaluation.evaluate.degenerate`); ``mhch train`` warns on the latter."""
     selection = run.selection
     if selection.epoch is None or selection.state is None:
         raise RunDirError(f"{run.run_dir}: no epoch was selected; delete the directory and rerun")
     run.model.load_state_dict(selection.state)
-    metrics = evaluate(run.model, run.data.split.test, run.truncation, run.config.threshold)
+    threshold = run.config.threshold
+    test = predict(run.model, run.data.split.test, run.truncation)
+    metrics: dict[str, Any] = dict(metrics_from_predictions(test, threshold))
     metrics["selected_epoch"] = selection.epoch
     metrics["validation_best"] = selection.value
+    metrics["degenerate"] = degenerate(test, threshold)
+    validation = predict(run.model, run.data.split.validation, run.truncation)
+    metrics["validation_degenerate"] = degenerate(validation, threshold)
     write_json_atomic(run.run_dir / METRICS, metrics)
     return metrics
 
 
-def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dict[str, float]:
+def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dict[str, Any]:
     """Train (or resume, or return at once if run_dir/metrics.json exists) and return test metrics.
 
     The whole run holds the directory's writer lock (:func:`mhch.training.rundir.run_lock`): a
