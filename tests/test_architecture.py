@@ -22,7 +22,12 @@ LAYERS: dict[str, int] = {
     "serving": 6,
     "experiments": 6,
     "cli": 7,
+    "api": 7,  # the Python API: the library's entry points for a program, as cli is for a shell
 }
+
+# The package's __init__ is the API's front door: it may look up mhch.api (lazily, on first
+# attribute access), nothing else above it.
+FACADE_IMPORTS = {"mhch.api"}
 
 
 def _package(module: str) -> str:
@@ -54,7 +59,19 @@ def test_no_module_imports_upward_or_sideways() -> None:
         relative = source.relative_to(PACKAGE).with_suffix("")
         own = relative.parts[0] if len(relative.parts) > 1 or relative.name != "__init__" else ""
         for name in _imports(source):
+            if relative.name == "__init__" and own == "" and name in FACADE_IMPORTS:
+                continue
             other = _package(name)
             if other != own and LAYERS[other] >= LAYERS[own]:
                 wrong.append(f"{relative} imports {name}")
     assert not wrong, wrong
+
+
+def test_importing_mhch_loads_no_torch() -> None:
+    """`import mhch` (and so `mhch --help`) stays light: the API is imported on first use."""
+    import subprocess
+    import sys
+
+    code = "import sys, mhch; mhch.__version__; print('torch' in sys.modules, 'mhch.api' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]

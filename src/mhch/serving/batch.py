@@ -47,10 +47,11 @@ def predict_dialogues(
     return out
 
 
-def _rows(
+def prediction_rows(
     dialogues: Sequence[Dialogue], decisions: Sequence[list[UtteranceDecision]], threshold: float
 ) -> Iterator[dict[str, Any]]:
-    """One output row per input utterance; those past the model's limit are unscored."""
+    """One row per input utterance in the predictions schema (docs/serving.md); those past the
+    model's limit are unscored."""
     for dialogue, scored_part in zip(dialogues, decisions, strict=True):
         for i, utterance in enumerate(dialogue.utterances):
             row: dict[str, Any] = {"dialogue_id": dialogue.id, "scored": i < len(scored_part)}
@@ -63,6 +64,21 @@ def _rows(
                 )  # fmt: skip
             row["label"] = None if utterance.label is None else utterance.label.name.lower()
             yield row
+
+
+def prepare_dialogues(run: LoadedRun, dialogues: Sequence[Dialogue], source: str) -> list[Dialogue]:
+    """Dialogues as the run's model takes them: text tokenised with the run's vocabulary, or
+    a clear error naming ``source`` when a token-id run gets text only."""
+    if run.vocab is not None:
+        from mhch.text.prepare import apply_text
+
+        return list(apply_text(dialogues, run.vocab))
+    if any(u.token_ids is None for d in dialogues for u in d.utterances):
+        raise ValueError(
+            f"{source}: has utterances without token ids, but run {run.config.model!r} was trained on "
+            "token ids (no vocabulary to tokenise text with)"
+        )
+    return list(dialogues)
 
 
 def predict_file(
@@ -82,21 +98,12 @@ def predict_file(
 
         run = load_run(Path(run))
     threshold = float(run.threshold if threshold is None else threshold)
-    dialogues = list(load_dataset(Path(input_path)).parts["all"])
-    if run.vocab is not None:
-        from mhch.text.prepare import apply_text
-
-        dialogues = apply_text(dialogues, run.vocab)
-    elif any(u.token_ids is None for d in dialogues for u in d.utterances):
-        raise ValueError(
-            f"{input_path}: has utterances without token ids, but run {run.config.model!r} was trained on "
-            "token ids (no vocabulary to tokenise text with)"
-        )
+    dialogues = prepare_dialogues(run, list(load_dataset(Path(input_path)).parts["all"]), str(input_path))
     decisions = predict_dialogues(run.model, dialogues, run.model.truncation, threshold, batch_size)
     rows = scored = 0
     # Streamed row by row into the temp file: a large input never needs its output in memory.
     with atomic_path(out_path) as tmp, open(tmp, "w", encoding="utf-8") as handle:
-        for row in _rows(dialogues, decisions, threshold):
+        for row in prediction_rows(dialogues, decisions, threshold):
             handle.write(json.dumps(row, ensure_ascii=False) + "\n")
             rows += 1
             scored += row["scored"]

@@ -1,0 +1,167 @@
+"""The Python API: the same library the CLI calls, in four names.
+
+- :func:`load` a run directory -> :class:`Predictor` (``predict(dialogues)``, ``stream()``)
+- :func:`train` -> :class:`TrainResult` (the run directory and its test metrics)
+- :func:`evaluate` -> a dict of metrics (``mhch evaluate --json``'s)
+- :mod:`metrics` = :mod:`mhch.evaluation.metrics`, the metric functions
+
+Decisions are dicts in the predictions schema of ``mhch predict`` and the service
+(docs/serving.md "Predictions schema"). Everything heavy (torch, the models) is imported on
+first use, so ``import mhch`` stays light.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from mhch.evaluation import metrics
+
+if TYPE_CHECKING:
+    from mhch.data.schema import Dialogue
+    from mhch.serving.predictor import HandoffPredictor
+    from mhch.training.rundir import LoadedRun
+
+__all__ = ["Predictor", "Stream", "TrainResult", "evaluate", "load", "metrics", "train"]
+
+# A dialogue as the API takes it: an mhch Dialogue, an mhch JSONL record ({"id", "utterances":
+# [{"role", "text" or "token_ids", ...}]}; the "mhch": 1 marker may be left out), or a raw RSSN
+# record ({"session": [...]}).
+DialogueLike = Any
+
+
+def _as_dialogue(value: DialogueLike, i: int) -> Dialogue:
+    from mhch.data.readers.jsonl import FORMAT_KEY, FORMAT_VERSION, record_to_dialogue
+    from mhch.data.readers.raw_json import raw_record_to_dialogue
+    from mhch.data.schema import Dialogue
+
+    where = f"dialogues[{i}]"
+    if isinstance(value, Dialogue):
+        return value
+    if not isinstance(value, Mapping):
+        raise TypeError(f"{where}: expected a Dialogue or a dict, got {type(value).__name__}")
+    if "session" in value:
+        return raw_record_to_dialogue(dict(value), where, f"dialogue-{i}")
+    return record_to_dialogue({"id": f"dialogue-{i}", **value, FORMAT_KEY: FORMAT_VERSION}, where)
+
+
+class Stream:
+    """One live conversation: :meth:`add` an utterance, get its decision (the service's
+    streaming path: one model step per utterance). From :meth:`Predictor.stream`."""
+
+    def __init__(self, predictor: HandoffPredictor) -> None:
+        self._predictor = predictor
+        self.id = f"stream-{uuid.uuid4().hex}"
+        self.decisions: list[dict[str, Any]] = []
+
+    def add(
+        self,
+        role: str,
+        text: str | None = None,
+        token_ids: Sequence[int] | None = None,
+        features: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Score the next utterance (``role``: ``customer`` or ``agent``); returns its decision.
+        ``expected_index`` guards the history: a conversation the predictor dropped raises
+        instead of silently starting again."""
+        decision = self._predictor.add_utterance(
+            self.id, role, text, token_ids, features, expected_index=len(self.decisions)
+        )
+        row = {"dialogue_id": self.id, "scored": True, **decision.to_dict(), "label": None}
+        self.decisions.append(row)
+        return row
+
+    def close(self) -> None:
+        """Forget the conversation's state."""
+        self._predictor.delete(self.id)
+
+
+class Predictor:
+    """A trained run, ready to score dialogues. From :func:`load`."""
+
+    def __init__(self, run: LoadedRun, threshold: float | None = None) -> None:
+        self.run = run
+        self.threshold = float(run.threshold if threshold is None else threshold)
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        self._streaming: HandoffPredictor | None = None
+
+    @property
+    def model_name(self) -> str:
+        return self.run.config.model
+
+    def predict(self, dialogues: Iterable[DialogueLike], batch_size: int = 32) -> list[list[dict[str, Any]]]:
+        """One list of decisions per dialogue, one decision per utterance (the rows of
+        ``mhch predict``: utterances past the model's limit have ``"scored": False``)."""
+        from mhch.serving.batch import predict_dialogues, prediction_rows, prepare_dialogues
+
+        given = [_as_dialogue(d, i) for i, d in enumerate(dialogues)]
+        prepared = prepare_dialogues(self.run, given, "dialogues")
+        decisions = predict_dialogues(
+            self.run.model, prepared, self.run.model.truncation, self.threshold, batch_size
+        )
+        rows = list(prediction_rows(prepared, decisions, self.threshold))
+        out: list[list[dict[str, Any]]] = []
+        for dialogue in prepared:
+            out.append(rows[: len(dialogue.utterances)])
+            rows = rows[len(dialogue.utterances) :]
+        return out
+
+    def stream(self) -> Stream:
+        """A new live conversation (causal models only, as ``mhch serve``)."""
+        if self._streaming is None:
+            from mhch.serving.predictor import HandoffPredictor
+
+            # No idle expiry: a library caller decides when a conversation ends (Stream.close).
+            self._streaming = HandoffPredictor(self.run, self.threshold, idle_seconds=float("inf"))
+        return Stream(self._streaming)
+
+
+def load(run_dir: str | Path, threshold: float | None = None) -> Predictor:
+    """A run directory written by ``mhch train`` (or :func:`train`); ``threshold`` overrides
+    the run's own (RUN/threshold.json, else its config's)."""
+    from mhch.training.rundir import load_run
+
+    return Predictor(load_run(Path(run_dir)), threshold)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run_dir: Path
+    metrics: dict[str, Any] = field(default_factory=dict)  # metrics.json: test metrics and flags
+
+
+def train(model: str, data: str | Path, out: str | Path, **options: Any) -> TrainResult:
+    """Train one run as ``mhch train`` does (resuming ``out`` when it holds the same run).
+    ``options`` are RunConfig fields: fold, seed, epochs, batch_size, lr, threshold,
+    model_params={...}, text={...}, handoff_class_weight, device, ..."""
+    from mhch.training.config import RunConfig
+    from mhch.training.trainer import train_run
+
+    config = RunConfig(model=model, data=str(data), **options)
+    return TrainResult(Path(out), train_run(config, Path(out), progress=False))
+
+
+def evaluate(
+    run_dir: str | Path,
+    split: str = "test",
+    data: str | None = None,
+    data_dir: str | None = None,
+    threshold: float | None = None,
+) -> dict[str, Any]:
+    """All metrics of a run on a split of its data (or of ``data``), as ``mhch evaluate``,
+    with ``degenerate`` ("never_transfers" / "always_transfers" / None)."""
+    from mhch.evaluation.evaluate import degenerate, metrics_from_predictions, predict
+    from mhch.training.data import split_part_for_run
+    from mhch.training.rundir import load_run
+
+    run = load_run(Path(run_dir))
+    cut = run.threshold if threshold is None else threshold
+    dialogues = split_part_for_run(run.config, run.vocab, split, data, data_dir)
+    preds = predict(run.model, dialogues, run.truncation)
+    result: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
+    result["degenerate"] = degenerate(preds, cut)
+    return result

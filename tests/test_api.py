@@ -1,0 +1,80 @@
+"""The Python API (mhch.api, re-exported by the mhch package): the same results as the CLI's
+library calls, on a tiny raw-text logreg run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+import mhch
+from mhch.data.registry import load_dataset
+from mhch.evaluation import metrics as metrics_module
+
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "raw_dialogues.jsonl"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("api") / "run"
+    result = mhch.train("logreg", FIXTURE, out, epochs=2, n_folds=3, batch_size=4, text={"min_count": 1})
+    assert isinstance(result, mhch.TrainResult) and result.run_dir == out
+    assert result.metrics == json.loads((out / "metrics.json").read_text())
+    return out
+
+
+def test_metrics_are_the_evaluation_module() -> None:
+    assert mhch.metrics is metrics_module
+    assert mhch.metrics.macro_f1([0, 1], [0, 1]) == 1.0
+
+
+def test_evaluate_matches_the_stored_test_metrics(run_dir: Path) -> None:
+    stored = json.loads((run_dir / "metrics.json").read_text())
+    evaluated = mhch.evaluate(run_dir)
+    assert evaluated == {k: v for k, v in stored.items() if k in evaluated}
+    assert "degenerate" in evaluated
+    assert mhch.evaluate(run_dir, threshold=1.0)["degenerate"] == "never_transfers"
+
+
+def test_predict_accepts_every_dialogue_form_and_stream_agrees(run_dir: Path) -> None:
+    predictor = mhch.load(run_dir, threshold=0.4)
+    assert predictor.model_name == "logreg" and predictor.threshold == 0.4
+    dialogues = list(load_dataset(FIXTURE).parts["all"])[:2]
+    raw = [json.loads(line) for line in FIXTURE.read_text(encoding="utf-8").splitlines()[:2]]
+    records = [
+        {"id": d.id, "utterances": [{"role": u.role.value, "text": u.text} for u in d.utterances]}
+        for d in dialogues
+    ]
+    from_objects = predictor.predict(dialogues)
+    assert [len(rows) for rows in from_objects] == [len(d.utterances) for d in dialogues]
+    assert all(r["scored"] and r["transfer"] == (r["transfer_probability"] > 0.4) for r in from_objects[0])
+
+    def strip(rows: list[list[dict]]) -> list[list[tuple]]:
+        return [[(r["dialogue_id"], r["index"], r["transfer_probability"]) for r in d] for d in rows]
+
+    assert strip(predictor.predict(raw)) == strip(from_objects)
+    assert strip(predictor.predict(records)) == strip(from_objects)
+
+    live = predictor.stream()
+    for u, row in zip(dialogues[0].utterances, from_objects[0], strict=True):
+        decision = live.add(u.role.value, text=u.text)
+        assert decision["index"] == row["index"] and decision["transfer"] == row["transfer"]
+        assert decision["transfer_probability"] == pytest.approx(row["transfer_probability"], abs=1e-6)
+    assert set(decision) == set(row)  # the one predictions schema
+    assert len(live.decisions) == len(dialogues[0].utterances)
+    live.close()
+
+
+def test_bad_input_gets_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
+    predictor = mhch.load(run_dir)
+    with pytest.raises(TypeError, match=r"dialogues\[0\]: expected a Dialogue or a dict"):
+        predictor.predict(["hello"])
+    with pytest.raises(ValueError, match=r"dialogues\[0\].*role"):
+        predictor.predict([{"utterances": [{"role": "robot", "text": "hi"}]}])
+    with pytest.raises(ValueError, match="threshold must be in"):
+        mhch.load(run_dir, threshold=2.0)
+    with pytest.raises(ValueError, match="no such run directory|not a run directory|does not exist"):
+        mhch.load(tmp_path / "nope")
