@@ -298,3 +298,20 @@ def test_code_cost_term_with_score_user_state() -> None:
     raw, s = out.extras["raw_handoff_probs"][:, 1], out.satisfaction_probs
     expected = ((raw[:, 0] * s[:, 0] + raw[:, 1] * s[:, 2]) / 2).mean()
     assert model.loss(out, batch).parts["cost"] == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_handoff_class_weight_reaches_the_handoff_term() -> None:
+    from mhch.cem.handoff_loss import handoff_loss
+
+    model = _cem()
+    model.pretraining = False
+    batch = sample_batch()
+    kind = model.settings.handoff_loss
+    with torch.no_grad():
+        out = model(batch)
+        plain = float(handoff_loss(out.handoff_probs, batch, kind))
+        assert model.loss(out, batch).parts["handoff"] == pytest.approx(plain)
+        model.handoff_class_weight = 4.0
+        expected = float(handoff_loss(out.handoff_probs, batch, kind, 4.0))
+        assert model.loss(out, batch).parts["handoff"] == pytest.approx(expected)
+    assert expected > plain  # the sample batch has transferable utterances

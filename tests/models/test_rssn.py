@@ -445,3 +445,19 @@ def test_streaming_equals_offline_on_real_dialogues(data_dir) -> None:
     assert len(picked[1]) > 50
     for d in picked:
         _check_stream(model, d, prefix_every=10)
+
+
+def test_handoff_class_weight_reaches_the_handoff_term() -> None:
+    from mhch.models.base import handoff_nll
+
+    model = tiny_model()
+    dialogues = edge_dialogues()
+    batch = collate(dialogues, RSSN_TRUNCATION)
+    out = outputs_of(model, dialogues)
+    assert model.handoff_class_weight is None  # off by default: the paper's loss
+    plain = model.loss(out, batch).parts["handoff"]
+    assert plain == pytest.approx(float(handoff_nll(out.handoff_probs, batch)))
+    model.handoff_class_weight = 4.0
+    weighted = model.loss(out, batch).parts["handoff"]
+    assert weighted == pytest.approx(float(handoff_nll(out.handoff_probs, batch, 4.0)))
+    assert weighted > plain  # edge_dialogues has transferable utterances
