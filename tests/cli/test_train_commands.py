@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
@@ -39,6 +41,20 @@ def _cli(args: list[str], cwd: Path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         text=True,
     )
+
+
+def test_train_without_a_terminal_prints_one_line_per_epoch(tiny_jsonl: Path, tmp_path: Path) -> None:
+    args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "3", "--batch-size", "8",
+            "--lr", "0.5", "--out", str(tmp_path / "run")]  # fmt: skip
+    proc = _cli(args, tmp_path)  # stdout is a pipe, as under `> log`, nohup or CI
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    epochs = [line for line in out.splitlines() if line.startswith("epoch ")]
+    pattern = r"epoch (\d)/3  loss \d+\.\d{4}  val \S+ \d\.\d{4} \(best \d\.\d{4}\)  \d+\.\d s"
+    assert [re.fullmatch(pattern, line).group(1) for line in epochs] == ["1", "2", "3"], out  # type: ignore[union-attr]
+    quiet = _cli([*args[:-1], str(tmp_path / "quiet"), "--no-progress"], tmp_path)
+    out, _ = quiet.communicate(timeout=120)
+    assert quiet.returncode == 0 and not [line for line in out.splitlines() if line.startswith("epoch ")]
 
 
 def _lines(path: Path) -> int:
@@ -99,7 +115,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tiny_jsonl: Path, tmp_pa
     assert evaluated == {k: v for k, v in resumed_metrics.items() if k in evaluated}
     rows = [json.loads(line) for line in pred_file.read_text().splitlines()]
     assert len(rows) == evaluated["n_utterances"]
-    assert {r["decision"] for r in rows} <= {"normal", "transferable"}
+    assert all(isinstance(r["transfer"], bool) and r["scored"] for r in rows)
 
     table = runner.invoke(app, ["evaluate", str(run_dir), "--split", "validation"])
     assert table.exit_code == 0 and "validation metrics" in table.output and "macro_f1" in table.output
@@ -187,3 +203,39 @@ def test_one_writer_per_run_directory(tiny_jsonl: Path, tmp_path: Path) -> None:
     # The loser's command, run again later, is told the directory holds another run.
     again = CliRunner().invoke(app, _long_args(tiny_jsonl, run_dir, loser))
     assert again.exit_code == 2 and "different config" in again.output and "seed" in again.output
+
+
+def test_a_model_that_never_transfers_is_warned_about(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """lr 0 keeps logreg at p = 0.5, never > 0.5: train, evaluate and serve say so and point to
+    `mhch threshold`; a model that does transfer gets no warning."""
+    import uvicorn
+
+    runner = CliRunner()
+    run_dir = tmp_path / "flat"
+    args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "1", "--lr", "0",
+            "--out", str(run_dir), "--no-progress"]  # fmt: skip
+    trained = runner.invoke(app, args)
+    assert trained.exit_code == 0, trained.output
+    expected = "marks no utterance transferable on the validation split at threshold 0.5 (never_transfers)"
+    assert expected in trained.output and f"mhch threshold {run_dir} --target f1" in trained.output
+    assert json.loads((run_dir / "metrics.json").read_text())["validation_degenerate"] == "never_transfers"
+
+    evaluated = runner.invoke(app, ["evaluate", str(run_dir), "--json"])
+    assert evaluated.exit_code == 0 and "on the test split" in evaluated.output
+    assert json.loads(evaluated.stdout)["degenerate"] == "never_transfers"
+
+    monkeypatch.setattr(uvicorn, "run", lambda *a, **kw: None)
+    served = runner.invoke(app, ["serve", str(run_dir)])
+    assert served.exit_code == 0 and expected in served.output
+    # Another threshold than the recorded one: nothing is known about it, nothing is said.
+    other = runner.invoke(app, ["serve", str(run_dir), "--threshold", "0.3"])
+    assert other.exit_code == 0 and "warning" not in other.output
+
+    good = tmp_path / "good"
+    good_args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "3",
+                 "--batch-size", "8", "--lr", "0.5", "--out", str(good), "--no-progress"]  # fmt: skip
+    ok = runner.invoke(app, good_args)
+    assert ok.exit_code == 0 and "warning" not in ok.output
+    assert "warning" not in runner.invoke(app, ["evaluate", str(good)]).output

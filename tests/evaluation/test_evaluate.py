@@ -97,21 +97,19 @@ def test_write_predictions_rows(tmp_path: Path) -> None:
     path = tmp_path / "out" / "pred.jsonl"
     assert write_predictions(preds, path, threshold=0.25) == 5
     rows = [json.loads(line) for line in path.read_text().splitlines()]
+    # The predictions schema shared with `mhch predict` and the service.
     assert rows[0] == {
         "dialogue_id": "d0",
+        "scored": True,
         "index": 0,
         "role": "customer",
+        "transfer_probability": pytest.approx(0.8),
+        "transfer": True,
+        "threshold": 0.25,
+        "user_state": None,
         "label": "transferable",
-        "probability": pytest.approx(0.8),
-        "decision": "transferable",
     }
-    assert [r["decision"] for r in rows] == [
-        "transferable",
-        "normal",
-        "transferable",
-        "transferable",
-        "normal",
-    ]
+    assert [r["transfer"] for r in rows] == [True, False, True, True, False]
     assert [p.name for p in path.parent.iterdir()] == ["pred.jsonl"]  # no temp file left
 
 
@@ -121,3 +119,14 @@ def test_predict_runs_on_generated_dialogues() -> None:
     preds = predict(model, dialogues, batch_size=3)
     assert [len(p.transfer_probs) for p in preds] == [len(d) for d in dialogues]
     assert all(p == pytest.approx(0.5) for pr in preds for p in pr.transfer_probs)  # zero init
+
+
+def test_degenerate_names_a_model_that_never_or_always_transfers() -> None:
+    from mhch.evaluation.evaluate import degenerate
+
+    preds = predict(_FixedModel(), _eval_dialogues()[:2])
+    probs = [p for pred in preds for p in pred.transfer_probs]
+    assert degenerate(preds, max(probs)) == "never_transfers"  # p > threshold is strict
+    assert degenerate(preds, min(probs) - 1e-6) == "always_transfers"
+    assert degenerate(preds, (min(probs) + max(probs)) / 2) is None
+    assert degenerate([], 0.5) is None
