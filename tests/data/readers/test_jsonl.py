@@ -11,6 +11,7 @@ from mhch.data.readers.jsonl import (
     dialogue_to_record,
     iter_jsonl,
     read_jsonl,
+    record_problems,
     record_to_dialogue,
     write_jsonl,
 )
@@ -88,7 +89,9 @@ def test_errors_name_file_and_line(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda r: r.pop("mhch"), "not an mhch record"),
+        (lambda r: r.update(mhch=2), '"mhch" is the format version and must be 1'),
+        (lambda r: r["utterances"][0].update(token_ids=None, text=None), "needs text .* or token_ids"),
+        (lambda r: r["utterances"][0].pop("role"), "utterance 0: no role"),
         (lambda r: r.update(utterances=[]), "has no utterances"),
         (lambda r: r["utterances"][0].update(role="robot"), "role must be 'customer' or 'agent'"),
         (lambda r: r["utterances"][0].update(token_ids=[1, -2]), "token_ids must be a list of non-negative"),
@@ -100,6 +103,35 @@ def test_bad_records_are_rejected(change, message: str) -> None:
     change(record)
     with pytest.raises(DatasetError, match=message):
         record_to_dialogue(record, "f.jsonl:7")
+
+
+def test_the_format_marker_is_optional() -> None:
+    record = dialogue_to_record(_dialogues()[0])
+    del record["mhch"]
+    assert record_to_dialogue(record, "f.jsonl:1") == _dialogues()[0]
+
+
+def test_every_problem_of_a_record_is_collected_and_the_error_names_the_format() -> None:
+    record = dialogue_to_record(_dialogues()[0])
+    record["utterances"][0]["label"] = "maybe"
+    record["utterances"][1]["role"] = "robot"
+    record["satisfaction"] = "happy"
+    problems = record_problems(record, "f.jsonl:7")
+    assert [p.split(": ", 2)[1] for p in problems] == [
+        "utterance 0",
+        "utterance 1",
+        "satisfaction must be one of unsatisfied, met, well_satisfied or null, got 'happy'",
+    ]
+    with pytest.raises(
+        DatasetError,
+        match=r"f\.jsonl:7: utterance 0: label .* \(and 2 more problems in this record\) \[read as mhch",
+    ):
+        record_to_dialogue(record, "f.jsonl:7")
+
+
+def test_an_rssn_record_in_an_mhch_file_is_named() -> None:
+    with pytest.raises(DatasetError, match=r'has "session", so it looks like an RSSN raw dialogue'):
+        record_to_dialogue({"id": "x", "session": []}, "f.jsonl:1")
 
 
 def test_numpy_feature_values_are_written_as_plain_numbers(tmp_path: Path) -> None:

@@ -79,7 +79,11 @@ def test_unannotated_fields_are_none(tmp_path: Path) -> None:
         (_raw(turn={"content": None}), r"utterance 0: content must be a string"),
         (_raw(score="0"), r"dialogue 1\): score code 0 out of range"),
         (_raw(session=[]), r"dialogue 1\): empty dialogue"),
-        ({"id": "x"}, r"no \"session\" list"),
+        ({"id": "x"}, r'an mhch dialogue needs an "utterances" list, an RSSN raw dialogue a "session" list'),
+        (
+            _raw(turn={"role": "agent", "senti": 9}),
+            r"role must be .* \(and 1 more problem in this record\) \[read as RSSN",
+        ),
     ],
 )
 def test_bad_raw_records(tmp_path: Path, record: dict, message: str) -> None:
@@ -88,6 +92,14 @@ def test_bad_raw_records(tmp_path: Path, record: dict, message: str) -> None:
     with pytest.raises(DatasetError, match=message) as err:
         read_json_dialogues(path)
     assert str(err.value).startswith(f"{path}:2")
+
+
+def test_a_record_with_utterances_and_no_marker_is_read_as_mhch(tmp_path: Path) -> None:
+    path = tmp_path / "own.jsonl"
+    record = {"id": "a", "utterances": [{"role": "customer", "text": "hello", "label": "normal"}]}
+    path.write_text(json.dumps(record) + "\n", encoding="utf-8")
+    dialogues, schema = read_json_file(path)
+    assert schema == "mhch-jsonl" and dialogues[0].utterances[0].text == "hello"
 
 
 def test_invalid_json_and_empty_file(tmp_path: Path) -> None:

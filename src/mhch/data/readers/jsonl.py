@@ -1,16 +1,17 @@
 """mhch's own JSON Lines format: one dialogue per line, enums written by name.
 
-``{"mhch": 1, "id": ..., "satisfaction": "met"|null, "utterances": [{"role": "customer",
+``{"mhch": 1 (optional), "id": ..., "satisfaction": "met"|null, "utterances": [{"role": "customer",
 "token_ids": [...]|null, "text": ...|null, "label": "transferable"|null,
 "sentiment": "neutral"|null, "features": {...}}]}``. Reading a file written here gives
-dialogues equal (``==``) to the ones written.
+dialogues equal (``==``) to the ones written. The JSON Schema of a record is
+:func:`mhch.data.format_schema.mhch_schema` (``mhch data schema``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from enum import Enum
 from pathlib import Path
 from typing import Any, TypeVar
@@ -34,8 +35,10 @@ from mhch.data.schema import (
 
 FORMAT_VERSION = 1
 FORMAT_KEY = "mhch"
+FORMAT_NAME = 'mhch format (a record with "utterances")'
 
 _E = TypeVar("_E", bound=Enum)
+_T = TypeVar("_T")
 
 
 def _name(value: Enum | None) -> str | None:
@@ -75,7 +78,8 @@ def _role(value: Any, where: str) -> Role:
     try:
         return Role(value)
     except ValueError:
-        raise DatasetError(f"{where}: role must be 'customer' or 'agent', got {value!r}") from None
+        allowed = " or ".join(repr(r.value) for r in Role)
+        raise DatasetError(f"{where}: role must be {allowed}, got {value!r}") from None
 
 
 def _is_number(value: Any) -> bool:
@@ -86,74 +90,147 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-def _check_features(features: dict[str, Any], token_ids: list[int] | None, at: str) -> None:
+def _feature_problems(features: dict[str, Any], token_ids: list[int] | None, at: str) -> list[str]:
     """The features models read must hold what the batcher puts into tensors: a value of the
     wrong type fails here naming the record, not inside a batch (or, worse, is skipped)."""
+    problems = []
     per_token = {FEATURE_TERM_FREQUENCY: (_is_number, "finite numbers"), FEATURE_POS: (_is_count, "tag ids")}
     for name, (valid, what) in per_token.items():
         if name not in features:
             continue
         value = features[name]
         if not isinstance(value, list) or not all(valid(v) for v in value):
-            raise DatasetError(f"{at}: features.{name} must be a list of {what}, got {value!r:.80}")
-        if token_ids is not None and len(value) != len(token_ids):
-            raise DatasetError(
-                f"{at}: features.{name} has {len(value)} entries for {len(token_ids)} token ids"
-            )
+            problems.append(f"{at}: features.{name} must be a list of {what}, got {value!r:.80}")
+        elif token_ids is not None and len(value) != len(token_ids):
+            problems.append(f"{at}: features.{name} has {len(value)} entries for {len(token_ids)} token ids")
     score = features.get(FEATURE_SENTIMENT_SCORE)
     if FEATURE_SENTIMENT_SCORE in features and not _is_number(score):
-        raise DatasetError(
+        problems.append(
             f"{at}: features.{FEATURE_SENTIMENT_SCORE} must be a finite number, got {score!r:.80}"
         )
     length = features.get(FEATURE_RAW_LENGTH)
     if FEATURE_RAW_LENGTH in features and not _is_count(length):
-        raise DatasetError(
+        problems.append(
             f"{at}: features.{FEATURE_RAW_LENGTH} must be a non-negative integer, got {length!r:.80}"
         )
+    return problems
 
 
-def record_to_dialogue(record: dict, where: str) -> Dialogue:
-    """Parse one record; ``where`` ("file:line") prefixes every error message."""
+class _Problems:
+    """Collects every problem of one record (``mhch data validate`` lists them all); parsing
+    goes on past a bad field so that the next one is checked too."""
+
+    def __init__(self) -> None:
+        self.messages: list[str] = []
+
+    def add(self, message: str) -> None:
+        self.messages.append(message)
+
+    def value(self, parse: Callable[[], _T]) -> _T | None:
+        try:
+            return parse()
+        except DatasetError as err:
+            self.messages.append(str(err))
+            return None
+
+
+def _parse_utterance(u: Any, at: str, problems: _Problems) -> Utterance | None:
+    if not isinstance(u, dict):
+        problems.add(f"{at}: expected a JSON object, got {type(u).__name__}")
+        return None
+    before = len(problems.messages)
+    token_ids = u.get("token_ids")
+    if token_ids is not None and (
+        not isinstance(token_ids, list)
+        or not all(isinstance(t, int) and not isinstance(t, bool) and t >= 0 for t in token_ids)
+    ):
+        problems.add(f"{at}: token_ids must be a list of non-negative integers or null")
+        token_ids = None
+    text = u.get("text")
+    if text is not None and not isinstance(text, str):
+        problems.add(f"{at}: text must be a string or null")
+    elif text is None and u.get("token_ids") is None:
+        problems.add(f"{at}: needs text (a string) or token_ids (a list of integers)")
+    features = u.get("features", {})
+    if not isinstance(features, dict):
+        problems.add(f"{at}: features must be an object")
+        features = {}
+    for message in _feature_problems(features, token_ids, at):
+        problems.add(message)
+    if "role" not in u:
+        problems.add(f"{at}: no role (must be {' or '.join(repr(r.value) for r in Role)})")
+        role = None
+    else:
+        role = problems.value(lambda: _role(u.get("role"), at))
+    label = problems.value(lambda: _enum(Handoff, u.get("label"), "label", at))
+    sentiment = problems.value(lambda: _enum(Sentiment, u.get("sentiment"), "sentiment", at))
+    if len(problems.messages) > before or role is None:
+        return None
+    return Utterance(
+        role=role, token_ids=token_ids, text=text, label=label, sentiment=sentiment, features=features
+    )
+
+
+def _parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
+    problems = _Problems()
     if not isinstance(record, dict):
-        raise DatasetError(f"{where}: expected a JSON object, got {type(record).__name__}")
-    if record.get(FORMAT_KEY) != FORMAT_VERSION:
-        raise DatasetError(f'{where}: not an mhch record (needs "{FORMAT_KEY}": {FORMAT_VERSION})')
+        return None, [f"{where}: expected a JSON object, got {type(record).__name__}"]
+    if FORMAT_KEY in record and record[FORMAT_KEY] != FORMAT_VERSION:
+        problems.add(
+            f'{where}: "{FORMAT_KEY}" is the format version and must be {FORMAT_VERSION} (or left out), '
+            f"got {record[FORMAT_KEY]!r}"
+        )
     dialogue_id = record.get("id")
     if not isinstance(dialogue_id, str):
-        raise DatasetError(f"{where}: id must be a string, got {dialogue_id!r}")
+        problems.add(f"{where}: id must be a string, got {dialogue_id!r}")
     raw_utterances = record.get("utterances")
-    if not isinstance(raw_utterances, list) or not raw_utterances:
-        raise DatasetError(f"{where}: dialogue {dialogue_id!r} has no utterances")
-    utterances = []
-    for i, u in enumerate(raw_utterances):
-        at = f"{where}: utterance {i}"
-        if not isinstance(u, dict):
-            raise DatasetError(f"{at}: expected a JSON object")
-        token_ids = u.get("token_ids")
-        if token_ids is not None and (
-            not isinstance(token_ids, list)
-            or not all(isinstance(t, int) and not isinstance(t, bool) and t >= 0 for t in token_ids)
-        ):
-            raise DatasetError(f"{at}: token_ids must be a list of non-negative integers or null")
-        text = u.get("text")
-        if text is not None and not isinstance(text, str):
-            raise DatasetError(f"{at}: text must be a string or null")
-        features = u.get("features", {})
-        if not isinstance(features, dict):
-            raise DatasetError(f"{at}: features must be an object")
-        _check_features(features, token_ids, at)
-        utterances.append(
-            Utterance(
-                role=_role(u.get("role"), at),
-                token_ids=token_ids,
-                text=text,
-                label=_enum(Handoff, u.get("label"), "label", at),
-                sentiment=_enum(Sentiment, u.get("sentiment"), "sentiment", at),
-                features=features,
-            )
+    utterances: list[Utterance | None] = []
+    if raw_utterances is None and "session" in record:
+        problems.add(
+            f'{where}: no "utterances" list; the record has "session", so it looks like an RSSN raw '
+            "dialogue: read it with `mhch train --data FILE` (which detects the format per record)"
         )
-    satisfaction = _enum(Satisfaction, record.get("satisfaction"), "satisfaction", where)
-    return Dialogue(id=dialogue_id, utterances=utterances, satisfaction=satisfaction)
+    elif not isinstance(raw_utterances, list) or not raw_utterances:
+        problems.add(
+            f'{where}: dialogue {dialogue_id!r} has no utterances (needs a non-empty "utterances" list)'
+        )
+    else:
+        utterances = [
+            _parse_utterance(u, f"{where}: utterance {i}", problems) for i, u in enumerate(raw_utterances)
+        ]
+    satisfaction = problems.value(
+        lambda: _enum(Satisfaction, record.get("satisfaction"), "satisfaction", where)
+    )
+    if problems.messages:
+        return None, problems.messages
+    assert isinstance(dialogue_id, str) and all(u is not None for u in utterances)
+    return Dialogue(id=dialogue_id, utterances=utterances, satisfaction=satisfaction), []  # type: ignore[arg-type]
+
+
+def record_problems(record: Any, where: str) -> list[str]:
+    """Every problem of one mhch record, each message starting with ``where`` and naming the
+    field (``[]`` when the record reads)."""
+    return _parse_record(record, where)[1]
+
+
+def first_problem_error(problems: list[str], format_name: str) -> DatasetError:
+    """The error a reader raises for a bad record: its first problem, how many more there are,
+    and the format the record was read as."""
+    more = len(problems) - 1
+    extra = f" (and {more} more problem{'s' if more > 1 else ''} in this record)" if more else ""
+    return DatasetError(
+        f"{problems[0]}{extra} [read as {format_name}; `mhch data validate FILE` lists every problem, "
+        "`mhch data schema` describes the format]"
+    )
+
+
+def record_to_dialogue(record: Any, where: str) -> Dialogue:
+    """Parse one record; ``where`` ("file:line") prefixes every error message. The
+    ``"mhch": 1`` marker is optional: a record with ``utterances`` is an mhch record."""
+    dialogue, problems = _parse_record(record, where)
+    if dialogue is None:
+        raise first_problem_error(problems, FORMAT_NAME)
+    return dialogue
 
 
 def _plain(value: Any) -> Any:

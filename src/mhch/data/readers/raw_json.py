@@ -2,18 +2,20 @@
 
 A dialogue is ``{"sessionID": str?, "score": "1"|"2"|"3", "session": [{"content": str,
 "label": 0|1, "round": int, "role": "c2b"|"b2c"|"c"|"b", "senti": 1..5}]}``. A file holds a
-JSON list of them or one per line. Files whose records carry the ``"mhch"`` key are mhch's
-own JSONL and are read with :mod:`mhch.data.readers.jsonl` instead.
+JSON list of them or one per line. Records with the ``"mhch"`` marker or an ``utterances``
+list are mhch's own format and are read with :mod:`mhch.data.readers.jsonl` instead; the
+JSON Schema of both is in :mod:`mhch.data.format_schema`.
 """
 
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from mhch.data.readers import DatasetError, map_code
-from mhch.data.readers.jsonl import FORMAT_KEY, record_to_dialogue
+from mhch.data.readers.jsonl import FORMAT_KEY, first_problem_error, record_problems, record_to_dialogue
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 
 # docs/design/rssn.md D1: the code tests == "b", the README shows "b2c"/"c2b"; accept both spellings.
@@ -28,6 +30,8 @@ RAW_SENTIMENT = {
 RAW_SATISFACTION = {1: Satisfaction.UNSATISFIED, 2: Satisfaction.MET, 3: Satisfaction.WELL_SATISFIED}
 RAW_LABELS = {0: Handoff.NORMAL, 1: Handoff.TRANSFERABLE}
 
+_E = TypeVar("_E", bound=Enum)
+
 
 def _code(value: Any) -> Any:
     """The raw files write codes as ints or digit strings; compare them as ints."""
@@ -36,53 +40,106 @@ def _code(value: Any) -> Any:
     return value
 
 
-def raw_record_to_dialogue(record: Any, where: str, default_id: str) -> Dialogue:
-    """Parse one RSSN-style raw dialogue. Missing label/senti/score mean "not annotated"."""
+def _raw_record(record: Any, where: str, default_id: str) -> tuple[Dialogue | None, list[str]]:
+    """Parse one RSSN-style raw dialogue, collecting every problem. Missing label/senti/score
+    mean "not annotated"."""
     if not isinstance(record, dict):
-        raise DatasetError(f"{where}: expected a JSON object, got {type(record).__name__}")
+        return None, [f"{where}: expected a JSON object, got {type(record).__name__}"]
+    problems: list[str] = []
+
+    def code(codes: dict[Any, _E], value: Any, what: str, at: str) -> _E | None:
+        if value is None:
+            return None
+        try:
+            return map_code(codes, _code(value), what, at)
+        except DatasetError as err:
+            problems.append(str(err))
+            return None
+
     session = record.get("session")
     if session is None:
-        raise DatasetError(f'{where}: no "session" list (not an RSSN raw dialogue)')
-    if not isinstance(session, list) or not session:
-        raise DatasetError(f'{where}: empty dialogue ("session" has no utterances)')
+        problems.append(f'{where}: no "session" list (not an RSSN raw dialogue)')
+    elif not isinstance(session, list) or not session:
+        problems.append(f'{where}: empty dialogue ("session" has no utterances)')
     dialogue_id = record.get("sessionID", default_id)
     if not isinstance(dialogue_id, str | int) or isinstance(dialogue_id, bool):
-        raise DatasetError(f"{where}: sessionID must be a string, got {dialogue_id!r}")
+        problems.append(f"{where}: sessionID must be a string, got {dialogue_id!r}")
     utterances = []
-    for j, turn in enumerate(session):
+    for j, turn in enumerate(session if isinstance(session, list) else []):
         at = f"{where}, utterance {j}"
         if not isinstance(turn, dict):
-            raise DatasetError(f"{at}: expected a JSON object")
+            problems.append(f"{at}: expected a JSON object, got {type(turn).__name__}")
+            continue
         content = turn.get("content")
         if not isinstance(content, str):
-            raise DatasetError(f"{at}: content must be a string, got {content!r}")
+            problems.append(f"{at}: content must be a string, got {content!r}")
         role = turn.get("role")
-        if role not in RAW_ROLES:
-            raise DatasetError(f"{at}: role must be one of b, b2c, c, c2b, got {role!r}")
-        label = turn.get("label")
-        senti = turn.get("senti")
-        utterances.append(
-            Utterance(
-                role=RAW_ROLES[role],
-                text=content,
-                label=None if label is None else map_code(RAW_LABELS, _code(label), "handoff label", at),
-                sentiment=None if senti is None else map_code(RAW_SENTIMENT, _code(senti), "senti", at),
+        if not isinstance(role, str) or role not in RAW_ROLES:
+            problems.append(f"{at}: role must be one of {', '.join(RAW_ROLES)}, got {role!r}")
+        label = code(RAW_LABELS, turn.get("label"), "handoff label", at)
+        sentiment = code(RAW_SENTIMENT, turn.get("senti"), "senti", at)
+        if not problems:
+            utterances.append(
+                Utterance(role=RAW_ROLES[str(role)], text=str(content), label=label, sentiment=sentiment)
             )
-        )
-    score = record.get("score")
-    satisfaction = None if score is None else map_code(RAW_SATISFACTION, _code(score), "score", where)
-    return Dialogue(id=str(dialogue_id), utterances=utterances, satisfaction=satisfaction)
+    satisfaction = code(RAW_SATISFACTION, record.get("score"), "score", where)
+    if problems:
+        return None, problems
+    return Dialogue(id=str(dialogue_id), utterances=utterances, satisfaction=satisfaction), []
+
+
+def raw_record_to_dialogue(record: Any, where: str, default_id: str) -> Dialogue:
+    """Parse one RSSN-style raw dialogue. Missing label/senti/score mean "not annotated"."""
+    dialogue, problems = _raw_record(record, where, default_id)
+    if dialogue is None:
+        raise first_problem_error(problems, FORMAT_RAW_NAME)
+    return dialogue
 
 
 FORMAT_RAW = "rssn-json"
 FORMAT_MHCH = "mhch-jsonl"
+FORMAT_RAW_NAME = 'RSSN raw format (a record with "session")'
+
+
+def record_format(record: Any) -> str | None:
+    """Which format one record is written in: mhch's (the optional ``"mhch"`` marker, or an
+    ``utterances`` list), RSSN's raw schema (a ``session`` list), or None (neither)."""
+    if not isinstance(record, dict):
+        return None
+    if FORMAT_KEY in record or "utterances" in record:
+        return FORMAT_MHCH
+    if "session" in record:
+        return FORMAT_RAW
+    return None
+
+
+def neither_format_message(record: Any, where: str) -> str:
+    if not isinstance(record, dict):
+        return f"{where}: expected a JSON object (one dialogue), got {type(record).__name__}"
+    keys = ", ".join(repr(k) for k in list(record)[:8]) or "none"
+    return (
+        f'{where}: not a dialogue in a format mhch reads: an mhch dialogue needs an "utterances" list, '
+        f'an RSSN raw dialogue a "session" list (keys found: {keys}); `mhch data schema` describes both'
+    )
+
+
+def record_problems_any(record: Any, where: str, default_id: str) -> tuple[str | None, list[str]]:
+    """(format, every problem) of one record of a JSON/JSONL dialogue file."""
+    found = record_format(record)
+    if found == FORMAT_MHCH:
+        return found, record_problems(record, where)
+    if found == FORMAT_RAW:
+        return found, _raw_record(record, where, default_id)[1]
+    return None, [neither_format_message(record, where)]
 
 
 def _to_dialogue(record: Any, where: str, default_id: str, seen: set[str]) -> Dialogue:
-    if isinstance(record, dict) and FORMAT_KEY in record:
-        seen.add(FORMAT_MHCH)
+    found = record_format(record)
+    if found is None:
+        raise DatasetError(neither_format_message(record, where))
+    seen.add(found)
+    if found == FORMAT_MHCH:
         return record_to_dialogue(record, where)
-    seen.add(FORMAT_RAW)
     return raw_record_to_dialogue(record, where, default_id)
 
 
