@@ -93,3 +93,33 @@ def test_cli_download_reports_failures_with_exit_2(tmp_path: Path, data_dir: Pat
     assert result.exit_code == 2
     assert "clothing/eval.pkl: downloaded" in result.output
     assert "clothing/train.pkl: FAILED" in result.output and "Traceback" not in result.output
+
+
+def test_schema_prints_the_json_schema_with_the_allowed_values() -> None:
+    result = runner.invoke(app, ["data", "schema"])
+    assert result.exit_code == 0, result.output
+    schema = json.loads(result.output)
+    utterance = schema["properties"]["utterances"]["items"]["properties"]
+    assert utterance["role"]["enum"] == ["customer", "agent"]
+    assert utterance["label"]["enum"] == ["normal", "transferable", None]
+    rssn = json.loads(runner.invoke(app, ["data", "schema", "--format", "rssn"]).output)
+    assert rssn["properties"]["session"]["items"]["properties"]["role"]["enum"] == ["b", "b2c", "c", "c2b"]
+    result = runner.invoke(app, ["data", "schema", "--format", "csv"])
+    assert result.exit_code == 2 and "unknown format 'csv'" in result.output
+
+
+def test_validate_lists_every_problem_and_exits_1(tmp_path: Path) -> None:
+    path = tmp_path / "mine.jsonl"
+    good = {"id": "a", "utterances": [{"role": "customer", "text": "hi", "label": "normal"}]}
+    bad = {"id": "b", "utterances": [{"role": "bot", "text": "hi", "label": "yes"}]}
+    path.write_text(f"{json.dumps(good)}\n{json.dumps(bad)}\n", encoding="utf-8")
+    result = runner.invoke(app, ["data", "validate", str(path)])
+    assert result.exit_code == 1, result.output
+    assert f"{path}:2 (dialogue 1): utterance 0: role must be 'customer' or 'agent'" in result.output
+    assert f"{path}:2 (dialogue 1): utterance 0: label must be one of normal, transferable" in result.output
+    assert "2 JSON records, format mhch-jsonl: 2 problem(s)" in result.output
+    path.write_text(f"{json.dumps(good)}\n", encoding="utf-8")
+    result = runner.invoke(app, ["data", "validate", str(path)])
+    assert result.exit_code == 0 and "1 JSON records, format mhch-jsonl: no problems" in result.output
+    result = runner.invoke(app, ["data", "validate", str(tmp_path / "nope.jsonl")])
+    assert result.exit_code == 2 and "no such file" in result.output

@@ -1,4 +1,4 @@
-"""`mhch data list|download|verify|stats|export`: thin wrappers over mhch.data."""
+"""`mhch data list|download|verify|stats|export|schema|validate`: thin wrappers over mhch.data."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.output import fail
+from mhch.cli.output import EXIT_RUNS_FAILED, fail
 from mhch.data.download import (
     ABSENT,
     DOWNLOADED,
@@ -23,6 +23,7 @@ from mhch.data.download import (
     download_dataset,
     verify_dataset,
 )
+from mhch.data.format_schema import SCHEMA_FORMATS, dialogue_schema, validate_file
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.registry import DATASETS, load_dataset, present_files, resolve_data_dir
 from mhch.data.stats import dataset_stats, stats_table
@@ -145,3 +146,35 @@ def export(
 
     count = _run(run)
     console.print(f"wrote {count} dialogues to {out}", markup=False, highlight=False)
+
+
+@data_commands.command("schema")
+def schema(
+    format_name: Annotated[
+        str,
+        typer.Option("--format", help=f"Which format: {' or '.join(SCHEMA_FORMATS)} (the RSSN raw schema)."),
+    ] = "mhch",
+) -> None:
+    """Print the JSON Schema of one dialogue record (allowed roles, labels, sentiments, satisfaction)."""
+    typer.echo(json.dumps(_run(lambda: dialogue_schema(format_name)), indent=2, ensure_ascii=False))
+
+
+@data_commands.command("validate")
+def validate(
+    path: Annotated[Path, typer.Argument(help="A .json or .jsonl dialogue file.")],
+) -> None:
+    """Check a dialogue file and name the line and field of every problem; exit 1 if there are any."""
+    if not path.is_file():
+        raise fail(f"{path}: no such file")
+    report = _run(lambda: validate_file(path))
+    for problem in report.problems:
+        typer.echo(problem)
+    summary = f"{path}: {report.records} JSON records, format {report.format}"
+    if report.ok:
+        typer.echo(f"{summary}: no problems")
+        return
+    typer.echo(f"{summary}: {len(report.problems)} problem(s)", err=True)
+    raise typer.Exit(EXIT_VALIDATION_PROBLEMS)
+
+
+EXIT_VALIDATION_PROBLEMS = EXIT_RUNS_FAILED  # 1: the file has problems (2 stays "could not check")

@@ -1,0 +1,149 @@
+"""The published JSON Schemas agree with what the readers accept; validate_file lists every problem."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mhch.data.format_schema import mhch_schema, rssn_schema, validate_file
+from mhch.data.readers.jsonl import record_problems
+from mhch.data.readers.raw_json import record_problems_any
+from mhch.data.schema import Handoff, Role, Satisfaction, Sentiment
+
+jsonschema = pytest.importorskip("jsonschema")
+
+GOOD_MHCH: dict[str, Any] = {
+    "id": "d0",
+    "satisfaction": "met",
+    "utterances": [
+        {"role": "customer", "text": "my parcel is late", "label": "transferable", "sentiment": "negative"},
+        {
+            "role": "agent",
+            "token_ids": [4, 5],
+            "features": {"tf": [0.5, 1.0], "pos": [1, 2], "sentiment_score": 0.4},
+        },
+    ],
+}
+GOOD_RSSN: dict[str, Any] = {
+    "sessionID": "s1",
+    "score": "2",
+    "session": [{"content": "hi", "label": 0, "round": 1, "role": "c2b", "senti": 3}],
+}
+
+
+def _variant(base: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
+    record = copy.deepcopy(base)
+    *parents, last = path.split(".")
+    target: Any = record
+    for key in parents:
+        target = target[int(key)] if key.isdigit() else target[key]
+    if value is KeyError:
+        del target[int(last) if last.isdigit() else last]
+    else:
+        target[int(last) if last.isdigit() else last] = value
+    return record
+
+
+MHCH_CASES = [
+    ("", None, True),
+    ("mhch", 1, True),
+    ("satisfaction", None, True),
+    ("utterances.0.label", None, True),
+    ("utterances.1.sentiment", "positive", True),
+    ("mhch", 2, False),
+    ("id", 3, False),
+    ("id", KeyError, False),
+    ("utterances", [], False),
+    ("utterances", KeyError, False),
+    ("satisfaction", "happy", False),
+    ("utterances.0.role", "robot", False),
+    ("utterances.0.role", KeyError, False),
+    ("utterances.0.label", "maybe", False),
+    ("utterances.0.sentiment", 1, False),
+    ("utterances.0.text", 5, False),
+    ("utterances.0.text", KeyError, False),  # neither text nor token ids
+    ("utterances.1.token_ids", [1, -1], False),
+    ("utterances.1.features", [], False),
+    ("utterances.1.features.tf", ["x", 1], False),
+    ("utterances.1.features.pos", [1, 1.5], False),
+    ("utterances.1.features.sentiment_score", "high", False),
+    ("utterances.1.features.raw_length", -1, False),
+    ("utterances.0", "text", False),
+]
+RSSN_CASES = [
+    ("", None, True),
+    ("score", KeyError, True),
+    ("score", 3, True),
+    ("session.0.label", KeyError, True),
+    ("session.0.senti", "5", True),
+    ("sessionID", KeyError, True),
+    ("score", 0, False),
+    ("session", [], False),
+    ("session.0.role", "agent", False),
+    ("session.0.content", None, False),
+    ("session.0.label", 2, False),
+    ("session.0.senti", 6, False),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "valid"), MHCH_CASES)
+def test_mhch_schema_and_reader_agree(path: str, value: Any, valid: bool) -> None:
+    record = _variant(GOOD_MHCH, path, value) if path else GOOD_MHCH
+    schema_ok = jsonschema.Draft202012Validator(mhch_schema()).is_valid(record)
+    reader_ok = not record_problems(record, "f:1")
+    assert (schema_ok, reader_ok) == (valid, valid)
+
+
+@pytest.mark.parametrize(("path", "value", "valid"), RSSN_CASES)
+def test_rssn_schema_and_reader_agree(path: str, value: Any, valid: bool) -> None:
+    record = _variant(GOOD_RSSN, path, value) if path else GOOD_RSSN
+    schema_ok = jsonschema.Draft202012Validator(rssn_schema()).is_valid(record)
+    found, problems = record_problems_any(record, "f:1", "f_0")
+    assert (schema_ok, found == "rssn-json" and not problems) == (valid, valid)
+
+
+def test_the_schemas_are_valid_json_schemas_listing_the_allowed_values() -> None:
+    for schema in (mhch_schema(), rssn_schema()):
+        jsonschema.Draft202012Validator.check_schema(schema)
+    utterance = mhch_schema()["properties"]["utterances"]["items"]["properties"]
+    assert utterance["role"]["enum"] == [r.value for r in Role]
+    assert utterance["label"]["enum"] == [*(m.lower() for m in Handoff.__members__), None]
+    assert utterance["sentiment"]["enum"] == ["negative", "neutral", "positive", None]
+    assert len(utterance["sentiment"]["enum"]) == len(Sentiment) + 1
+    satisfaction = mhch_schema()["properties"]["satisfaction"]["enum"]
+    assert satisfaction == ["unsatisfied", "met", "well_satisfied", None] and len(Satisfaction) == 3
+
+
+def test_validate_file_names_every_problem_by_line(tmp_path: Path) -> None:
+    bad = _variant(_variant(GOOD_MHCH, "utterances.0.label", "maybe"), "utterances.1.role", "bot")
+    rssn = _variant(GOOD_RSSN, "session.0.senti", 9)
+    path = tmp_path / "mine.jsonl"
+    lines = [json.dumps(GOOD_MHCH), json.dumps(bad), "{oops", "", json.dumps(rssn), json.dumps({"x": 1})]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    report = validate_file(path)
+    assert report.records == 4 and report.dialogues == 1 and not report.ok
+    assert [p[len(str(path)) :].split(":")[1].split(" ")[0] for p in report.problems] == [
+        "2",
+        "2",
+        "3",
+        "5",
+        "6",
+    ]
+    assert "utterance 0: label must be one of normal, transferable or null" in report.problems[0]
+    assert "utterance 1: role must be 'customer' or 'agent'" in report.problems[1]
+    assert "invalid JSON" in report.problems[2] and "senti code 9" in report.problems[3]
+    assert 'an mhch dialogue needs an "utterances" list' in report.problems[4]
+    assert report.format == "mixed"
+
+
+def test_validate_file_accepts_a_json_list_and_a_clean_file(tmp_path: Path) -> None:
+    path = tmp_path / "list.json"
+    path.write_text(json.dumps([GOOD_RSSN, GOOD_RSSN]), encoding="utf-8")
+    report = validate_file(path)
+    assert report.ok and report.dialogues == 2 and report.format == "rssn-json"
+    path.write_text("\n", encoding="utf-8")
+    assert validate_file(path).problems == [f"{path}: file is empty"]
