@@ -121,3 +121,106 @@ def test_bad_input_is_reported_clearly() -> None:
         prepare_text_split(Split([good], [], [], "public-subset", 0, 5, "t"), {"min_count": 0})
     with pytest.raises(ValueError, match=r"invalid text options: tokenizer"):
         prepare_text_split(Split([good], [], [], "public-subset", 0, 5, "t"), {"tokenizer": "x"})
+
+
+ENGLISH = Dialogue(
+    "en",
+    [
+        Utterance(Role.CUSTOMER, text="Where is my order? This is useless!"),
+        Utterance(Role.AGENT, text="Let me check your order."),
+        Utterance(Role.CUSTOMER, text="Thanks, great help", sentiment=Sentiment.NEUTRAL),
+        Utterance(Role.CUSTOMER, text="order 12345"),
+    ],
+)
+CHINESE = Dialogue(
+    "zh",
+    [
+        Utterance(Role.CUSTOMER, text="质量太差了，我要转人工"),
+        Utterance(Role.AGENT, text="亲，您好，请问有什么可以帮您"),
+        Utterance(Role.CUSTOMER, text="ok"),
+    ],
+)
+
+
+def _one_part(dialogue: Dialogue) -> Split:
+    return Split([dialogue], [dialogue], [dialogue], "public-subset", 0, 5, "test")
+
+
+@pytest.mark.parametrize("options", [{}, {"language": "en"}])
+def test_english_gets_vader_sentiment_and_no_pos(options: dict) -> None:
+    from mhch.text.sentiment import vader_probability
+    from mhch.training.data import build_data_info
+
+    out, vocab = prepare_text_split(_one_part(ENGLISH), {"min_count": 1, **options})
+    utterances = out.train[0].utterances
+    assert all("pos" not in u.features for u in utterances)
+    assert [u.features["sentiment_score"] for u in utterances] == [
+        vader_probability(u.text or "") for u in ENGLISH.utterances
+    ]
+    # Unlabelled utterances take VADER's class; the label of the third one is kept.
+    assert [u.sentiment for u in utterances] == [Sentiment.NEGATIVE, *[Sentiment.NEUTRAL] * 3]
+    saved = Vocabulary.from_dict(vocab.to_dict()).text_options
+    assert saved["corpus_language"] == "en"
+    assert (saved["sentiment_negative_below"], saved["sentiment_positive_above"]) == (0.475, 0.525)
+    assert saved["features"] == ["tf", "sentiment_score"]
+    assert apply_text([ENGLISH], vocab) == out.test
+    assert prepare_utterance(ENGLISH.utterances[0], vocab) == utterances[0]
+    batch = collate(out.train)
+    assert batch.pos_ids is None and batch.sentiment_score is not None
+    info = build_data_info(out.train, len(vocab), None)
+    assert info.has_pos is False and info.has_sentiment_score and info.has_term_frequency
+
+
+def test_a_chinese_corpus_keeps_jieba_pos_and_snownlp_and_saves_its_language() -> None:
+    out, vocab = prepare_text_split(_one_part(CHINESE), {"min_count": 1})
+    utterances = out.train[0].utterances
+    assert [u.features["pos"] for u in utterances] == [
+        pos_ids(tokenize_with_pos(u.text or "")[1]) for u in CHINESE.utterances
+    ]
+    assert [u.features["sentiment_score"] for u in utterances] == [
+        snownlp_probability(u.text or "") for u in CHINESE.utterances
+    ]
+    assert utterances[2].features["sentiment_score"] == 0.5  # "ok": SnowNLP's neutral, not VADER
+    assert vocab.text_options["corpus_language"] == "zh"
+    assert (
+        vocab.text_options["sentiment_negative_below"],
+        vocab.text_options["sentiment_positive_above"],
+    ) == (
+        0.4,
+        0.6,
+    )
+
+
+def test_a_vocabulary_without_a_corpus_language_keeps_the_path_it_was_built_with() -> None:
+    # Vocabularies saved before the corpus language existed were built on the SnowNLP / jieba
+    # POS path, English runs included (POS eng/m/x, sentiment 0.5): they must keep it.
+    out, vocab = prepare_text_split(_one_part(ENGLISH), {"min_count": 1, "language": "en"})
+    legacy = dict(vocab.text_options)
+    del legacy["corpus_language"]
+    legacy.update(
+        features=["tf", "pos", "sentiment_score"], sentiment_negative_below=0.4, sentiment_positive_above=0.6
+    )
+    old = Vocabulary(vocab.tokens, vocab.term_frequency, legacy)
+    (again,) = apply_text([ENGLISH], old)
+    assert [u.features["pos"] for u in again.utterances] == [
+        pos_ids(tokenize_with_pos(u.text or "", "en")[1]) for u in ENGLISH.utterances
+    ]
+    assert {u.features["sentiment_score"] for u in again.utterances} == {0.5}
+    assert [u.token_ids for u in again.utterances] == [u.token_ids for u in out.test[0].utterances]
+
+
+def test_the_corpus_language_follows_the_training_majority() -> None:
+    from mhch.text.prepare import corpus_language
+
+    assert corpus_language(["我要转人工", "ok", "好的"], "auto") == "zh"
+    assert corpus_language(["hello", "我要转人工", "thanks"], "auto") == "en"
+    assert corpus_language(["hello"], "zh") == "zh" and corpus_language(["你好"], "en") == "en"
+
+
+def test_every_text_option_is_in_the_help_with_its_default() -> None:
+    from mhch.text.prepare import TextOptions, text_options_help
+
+    lines = text_options_help().splitlines()
+    assert [line.split(" ", 1)[0] for line in lines] == list(TextOptions.model_fields)
+    assert "min_count (default 2): drop tokens" in lines[2]
+    assert lines[0].startswith("language (default auto): auto, zh or en.")

@@ -29,3 +29,14 @@ def test_snownlp_scores_chinese_and_leaves_english_neutral() -> None:
     assert snownlp_probability("非常喜欢，质量很好") > 0.6
     assert snownlp_probability("terrible, awful service") == 0.5
     assert snownlp_probability("") == 0.5
+
+
+def test_vader_scores_english_in_the_features_range() -> None:
+    from mhch.text.sentiment import VADER_THRESHOLDS, vader_compound_to_probability, vader_probability
+
+    assert [vader_compound_to_probability(c) for c in (-1.0, 0.0, 1.0)] == [0.0, 0.5, 1.0]
+    assert vader_probability("This is useless, I want a human!") < VADER_THRESHOLDS.negative_below
+    assert vader_probability("thanks, that was a great help") > VADER_THRESHOLDS.positive_above
+    assert vader_probability("my order 123") == 0.5
+    assert vader_probability("   ") == 0.5
+    assert (VADER_THRESHOLDS.negative_below, VADER_THRESHOLDS.positive_above) == (0.475, 0.525)

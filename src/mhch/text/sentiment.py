@@ -1,14 +1,20 @@
-"""Local (per-utterance) sentiment for raw text: from labels where present, else SnowNLP.
+"""Local (per-utterance) sentiment for raw text: from labels where present, else a scorer.
 
-SnowNLP's ``sentiments`` is a naive-Bayes probability that Chinese text is positive. It is
-mapped to the three classes with two thresholds (defaults from the project's design notes):
+Every scorer gives a score in [0, 1] (0.5 = neutral), used both as DAMI's sentiment feature
+and, with two thresholds, for the three classes of unlabelled utterances:
 
-    p < negative_below (0.4)            -> negative
-    negative_below <= p <= positive_above (0.6) -> neutral
-    p > positive_above                  -> positive
+    p < negative_below             -> negative
+    negative_below <= p <= positive_above -> neutral
+    p > positive_above             -> positive
 
-SnowNLP is trained on Chinese reviews only, so English (or empty) text gets the neutral
-probability 0.5 and therefore the neutral class; English corpora should carry labels.
+Chinese corpora: SnowNLP's ``sentiments``, a naive-Bayes probability that Chinese text is
+positive; thresholds 0.4 / 0.6 (the project's design notes). SnowNLP is trained on Chinese
+reviews only, so non-Chinese (or empty) utterances in a Chinese corpus get the neutral 0.5.
+
+English corpora: VADER (vaderSentiment). Its ``compound`` score lies in [-1, 1] and is
+mapped linearly, p = (compound + 1) / 2, so 0 (no sentiment words) is 0.5. The thresholds
+0.475 / 0.525 are VADER's own cut-offs, compound <= -0.05 negative and >= 0.05 positive
+(here strictly below / above, as for SnowNLP).
 """
 
 from __future__ import annotations
@@ -20,8 +26,10 @@ from mhch.data.schema import Sentiment
 from mhch.text.tokenize import Language, resolve_language
 
 NEUTRAL_PROBABILITY = 0.5
+VADER_NEUTRAL_BAND = 0.05  # |compound| < 0.05 is neutral (the VADER authors' cut-off)
 
 _snownlp: Any = None
+_vader: Any = None
 
 
 @dataclass(frozen=True)
@@ -47,6 +55,29 @@ def snownlp_probability(text: str, language: Language = "auto") -> float:
 
         _snownlp = SnowNLP
     return float(_snownlp(text).sentiments)
+
+
+SNOWNLP_THRESHOLDS = SentimentThresholds(0.4, 0.6)
+VADER_THRESHOLDS = SentimentThresholds(
+    (1.0 - VADER_NEUTRAL_BAND) / 2, (1.0 + VADER_NEUTRAL_BAND) / 2
+)  # compound -0.05 / +0.05 mapped into [0, 1]
+
+
+def vader_compound_to_probability(compound: float) -> float:
+    """VADER's compound score in [-1, 1] mapped linearly into the [0, 1] range of the features."""
+    return min(1.0, max(0.0, (float(compound) + 1.0) / 2.0))
+
+
+def vader_probability(text: str) -> float:
+    """Sentiment of English text from VADER, in [0, 1]; 0.5 for empty text."""
+    global _vader
+    if not text.strip():
+        return NEUTRAL_PROBABILITY
+    if _vader is None:
+        from vaderSentiment.vaderSentiment import SentimentIntensityAnalyzer  # type: ignore[import-untyped]
+
+        _vader = SentimentIntensityAnalyzer()
+    return vader_compound_to_probability(_vader.polarity_scores(text)["compound"])
 
 
 def sentiment_from_probability(probability: float, thresholds: SentimentThresholds) -> Sentiment:
