@@ -224,3 +224,15 @@ def test_every_text_option_is_in_the_help_with_its_default() -> None:
     assert [line.split(" ", 1)[0] for line in lines] == list(TextOptions.model_fields)
     assert "min_count (default 2): drop tokens" in lines[2]
     assert lines[0].startswith("language (default auto): auto, zh or en.")
+
+
+def test_train_help_lists_every_text_option() -> None:
+    from typer.testing import CliRunner
+
+    from mhch.cli.main import app
+    from mhch.text.prepare import TextOptions
+
+    result = CliRunner().invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0
+    for name in TextOptions.model_fields:
+        assert f"{name} (default " in result.output

@@ -124,7 +124,17 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
-@commands.command()
+def _text_epilog() -> str:
+    """The --text keys for `mhch train --help`, one paragraph each (rich help joins single lines)."""
+    from mhch.text.prepare import text_options_help
+
+    lines = text_options_help().splitlines()
+    return "\n\n".join(
+        ["--text options for raw-text data (key=value, value as JSON or a plain word):", *lines]
+    )
+
+
+@commands.command(epilog=_text_epilog())
 def train(
     model: str = typer.Option(
         ..., "--model", help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...)."
@@ -147,7 +157,11 @@ def train(
     param: list[str] | None = typer.Option(
         None, "--param", help="Model hyperparameter key=value (JSON value), repeatable."
     ),
-    text: list[str] | None = typer.Option(None, "--text", help="Raw-text option key=value, repeatable."),
+    text: list[str] | None = typer.Option(
+        None,
+        "--text",
+        help="Raw-text option key=value, repeatable (e.g. language=en); the keys are listed below.",
+    ),
     dami_shuffle_bug: bool = typer.Option(
         False,
         "--dami-shuffle-bug",
