@@ -147,3 +147,16 @@ def test_validate_file_accepts_a_json_list_and_a_clean_file(tmp_path: Path) -> N
     assert report.ok and report.dialogues == 2 and report.format == "rssn-json"
     path.write_text("\n", encoding="utf-8")
     assert validate_file(path).problems == [f"{path}: file is empty"]
+
+
+def test_the_readme_example_is_a_valid_dialogue_file(tmp_path: Path) -> None:
+    import re
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    (example,) = re.findall(r"```jsonl\n(.*?)```", readme, re.DOTALL)
+    path = tmp_path / "example.jsonl"
+    path.write_text(example, encoding="utf-8")
+    report = validate_file(path)
+    assert report.ok and report.dialogues == 2 and report.format == "mhch-jsonl", report.problems
+    validator = jsonschema.Draft202012Validator(mhch_schema())
+    assert all(validator.is_valid(json.loads(line)) for line in example.splitlines())
