@@ -188,7 +188,7 @@ def _parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
     if raw_utterances is None and "session" in record:
         problems.add(
             f'{where}: no "utterances" list; the record has "session", so it looks like an RSSN raw '
-            "dialogue: read it with `mhch train --data FILE` (which detects the format per record)"
+            "dialogue, not an mhch one"
         )
     elif not isinstance(raw_utterances, list) or not raw_utterances:
         problems.add(
