@@ -180,6 +180,12 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str]]]:
             ([good, "--out", str(root / "e.jsonl"), "--part", "bogus"], "has no part 'bogus'"),
             ([str(f["tf_x"]), "--out", str(root / "e.jsonl")], "tf_x.jsonl:3"),
         ],
+        "data schema": [(["--format", "csv"], "unknown format 'csv'")],
+        "data validate": [
+            ([str(f["tf_x"])], "tf_x.jsonl:3 (dialogue 2): utterance 1: features.tf must be a list"),
+            ([str(f["not_json"])], "not-json.jsonl:1: invalid JSON"),
+            ([str(root / "missing.jsonl")], "no such file"),
+        ],
         "data synth": [
             (["--out", str(root / "no-such-dir" / "s.jsonl")], "does not exist"),
             (["--out", str(root), "--n", "3"], "is a directory"),
