@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mhch.data.schema import Handoff, Role
+
 
 def write_pickles(path: Path, objects: list[object]) -> Path:
     with path.open("wb") as f:
@@ -63,3 +65,19 @@ def rssn_objects() -> list[object]:
         [[0, 2], [1] * 51],
         [0, 2],
     ]
+
+
+def dialogue_counts(dialogues: list) -> dict[str, int]:
+    """The statistics the reader tests compare against docs/data.md."""
+    utts = [u for d in dialogues for u in d.utterances]
+    return {
+        "dialogues": len(dialogues),
+        "utterances": len(utts),
+        "transferable": sum(u.label is Handoff.TRANSFERABLE for u in utts),
+        "customer": sum(u.role is Role.CUSTOMER for u in utts),
+        "transferable_customer": sum(
+            u.label is Handoff.TRANSFERABLE and u.role is Role.CUSTOMER for u in utts
+        ),
+        "with_transfer": sum(any(u.label is Handoff.TRANSFERABLE for u in d.utterances) for d in dialogues),
+        "empty": sum(not u.token_ids for u in utts),
+    }

@@ -6,27 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from crafted_files import dami_objects, write_pickles
+from crafted_files import dami_objects, dialogue_counts, write_pickles
 
 from mhch.data.readers import DatasetError
 from mhch.data.readers.dami import read_dami_pickle, read_vocab
 from mhch.data.safe_pickle import load_pickles
 from mhch.data.schema import Handoff, Role
-
-
-def _counts(dialogues):
-    utts = [u for d in dialogues for u in d.utterances]
-    return {
-        "dialogues": len(dialogues),
-        "utterances": len(utts),
-        "transferable": sum(u.label is Handoff.TRANSFERABLE for u in utts),
-        "customer": sum(u.role is Role.CUSTOMER for u in utts),
-        "transferable_customer": sum(
-            u.label is Handoff.TRANSFERABLE and u.role is Role.CUSTOMER for u in utts
-        ),
-        "with_transfer": sum(any(u.label is Handoff.TRANSFERABLE for u in d.utterances) for d in dialogues),
-        "empty": sum(not u.token_ids for u in utts),
-    }
 
 
 @pytest.mark.parametrize(
@@ -59,7 +44,7 @@ def _counts(dialogues):
     ],
 )
 def test_clothing_counts_match_the_readme(clothing, part: str, expected: dict) -> None:
-    assert _counts(clothing.parts[part]) == expected
+    assert dialogue_counts(clothing.parts[part]) == expected
 
 
 def test_clothing_utterance_fields(clothing, data_dir: Path) -> None:

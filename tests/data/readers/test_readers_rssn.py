@@ -7,26 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from crafted_files import rssn_objects, write_pickles
+from crafted_files import dialogue_counts, rssn_objects, write_pickles
 
 from mhch.data.readers import DatasetError
 from mhch.data.readers.rssn import read_rssn_pickle
 from mhch.data.schema import Handoff, Role, Satisfaction, Sentiment
-
-
-def _counts(dialogues):
-    utts = [u for d in dialogues for u in d.utterances]
-    return {
-        "dialogues": len(dialogues),
-        "utterances": len(utts),
-        "transferable": sum(u.label is Handoff.TRANSFERABLE for u in utts),
-        "customer": sum(u.role is Role.CUSTOMER for u in utts),
-        "transferable_customer": sum(
-            u.label is Handoff.TRANSFERABLE and u.role is Role.CUSTOMER for u in utts
-        ),
-        "with_transfer": sum(any(u.label is Handoff.TRANSFERABLE for u in d.utterances) for d in dialogues),
-        "empty": sum(not u.token_ids for u in utts),
-    }
 
 
 @pytest.mark.parametrize(
@@ -62,7 +47,7 @@ def _counts(dialogues):
 )
 def test_makeup2_counts_match_the_readme(makeup2, part: str, expected: dict, sentiment: tuple) -> None:
     dialogues = makeup2.parts[part]
-    assert _counts(dialogues) == expected
+    assert dialogue_counts(dialogues) == expected
     senti = Counter(u.sentiment for d in dialogues for u in d.utterances)
     assert (senti[Sentiment.NEGATIVE], senti[Sentiment.NEUTRAL], senti[Sentiment.POSITIVE]) == sentiment
     assert Counter(d.satisfaction for d in dialogues) == {s: 118 for s in Satisfaction}
