@@ -210,6 +210,35 @@ def test_on_epoch_start_reaches_the_backbone() -> None:
     assert seen == [3]
 
 
+def test_reset_optimizer_at_switch_is_requested_once_at_the_first_main_epoch() -> None:
+    """docs/design/cem.md D19: the trainer clears the optimiser state when on_epoch_start says so."""
+    plain = CEM(FakeBackbone(), CEMConfig(variant="c", pre_epochs=3))
+    remedied = CEM(FakeBackbone(), CEMConfig(variant="c", pre_epochs=3, reset_optimizer_at_switch=True))
+    assert [plain.on_epoch_start(e) for e in range(1, 7)] == [False] * 6
+    assert [remedied.on_epoch_start(e) for e in range(1, 7)] == [False, False, False, True, False, False]
+    no_phase = CEM(FakeBackbone(), CEMConfig(variant="c", pre_epochs=0, reset_optimizer_at_switch=True))
+    assert not any(no_phase.on_epoch_start(e) for e in range(1, 4))  # one phase: nothing to switch
+    assert remedied.describe()["reset_optimizer_at_switch"] is True
+
+
+def test_pretrain_nll_weight_adds_the_handoff_loss_to_pretraining() -> None:
+    batch = sample_batch()
+    plain = CEM(FakeBackbone(), CEMConfig(variant="c"))
+    weighted = CEM(FakeBackbone(), CEMConfig(variant="c", pretrain_nll_weight=0.1))
+    for model in (plain, weighted):
+        model.on_epoch_start(1)
+    base = plain.loss(plain(batch), batch)
+    terms = weighted.loss(weighted(batch), batch)
+    assert terms.parts["pretrain_phase"] == 1.0 and "handoff" not in base.parts
+    assert terms.total.item() == pytest.approx(base.total.item() + 0.1 * terms.parts["handoff"], rel=1e-6)
+    weighted.on_epoch_start(21)  # the main phase is unchanged: weight 1 on L_h as always
+    main = weighted.loss(weighted(batch), batch)
+    expected = main.parts["handoff"] + 0.01 * main.parts["cost"] + 0.3 * main.parts["satisfaction"]
+    assert main.total.item() == pytest.approx(expected, rel=1e-6)
+    with pytest.raises(ValueError):
+        CEMConfig(variant="c", pretrain_nll_weight=-1.0)
+
+
 # ----- the code preset (docs/design/cem.md §4.2-§5.2) --------------------------------------------------
 def test_code_preset_settings_and_single_phase() -> None:
     model = _cem(preset="code", variant="full")

@@ -190,6 +190,39 @@ def test_epoch_start_hook_and_model_defaults(
     assert metrics["validation_best"] == max(r["validation"]["auc"] for r in _records(tmp_path / "run"))
 
 
+class _ResettingLogReg(LogisticRegression):
+    def on_epoch_start(self, epoch: int) -> bool:
+        return epoch == 2  # a phase change before epoch 2 (docs/design/cem.md D19)
+
+
+def test_true_from_epoch_start_clears_the_optimiser_state(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    registry.get_spec("logreg")
+    seen: dict[str, list[list[int]]] = {}
+    real_train_epoch = trainer._train_epoch
+
+    def recording(model, optimizer, inputs, on_step):  # type: ignore[no-untyped-def]
+        steps = [int(state["step"]) for state in optimizer.state.values()]
+        seen.setdefault(type(model).__name__, []).append(sorted(set(steps)))
+        return real_train_epoch(model, optimizer, inputs, on_step)
+
+    monkeypatch.setattr(trainer, "_train_epoch", recording)
+    for cls in (_ResettingLogReg, _HookedLogReg):
+        spec = ModelSpec(
+            name=f"test-{cls.__name__.lower()}",
+            description="logreg with an on_epoch_start hook (tests only)",
+            config_cls=LogRegConfig,
+            build=lambda config, data, cls=cls: cls(data.vocab_size),
+            training=HOOKED_SPEC.training,
+        )
+        monkeypatch.setitem(registry._REGISTRY, spec.name, spec)
+        train_run(RunConfig(model=spec.name, data=str(tiny_jsonl)), tmp_path / spec.name, progress=False)
+    kept, reset = seen["_HookedLogReg"], seen["_ResettingLogReg"]
+    assert kept[0] == [] and kept[1] and kept[2][0] == 2 * kept[1][0]  # Adam's step count runs on
+    assert reset[0] == [] and reset[1] == [] and reset[2] == kept[1]  # cleared before epoch 2 only
+
+
 def test_dami_shuffle_bug_feeds_the_misaligned_epoch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     data = tmp_path / "feat.jsonl"
     write_jsonl(make_dialogues(30, seed=2, dami_features=True), data)

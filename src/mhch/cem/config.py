@@ -47,6 +47,8 @@ class CEMSettings:
     handoff_loss: HandoffLoss
     cost_loss: CostLoss
     pretrain_loss: PretrainLoss
+    pretrain_nll_weight: float = 0.0
+    reset_optimizer_at_switch: bool = False
 
     @property
     def uses_user_state(self) -> bool:
@@ -104,6 +106,11 @@ class CEMConfig(ModelConfig):
 
     ``pre_epochs``: how many epochs (numbered from 1) pretrain the cost simulator; paper preset
     20 (of 80, docs/design/cem.md D11), code preset 0 (the code's pretraining was a no-op, D9).
+
+    Remedies for the CEM-DAMI(C) collapse (docs/design/cem.md D19), off in both presets:
+    ``pretrain_nll_weight`` adds that weight times the handoff loss L_h to L_cpre during
+    pretraining; ``reset_optimizer_at_switch`` asks the trainer to clear the optimiser's state
+    (Adam's moments and step count) when the main phase starts.
     """
 
     # The paper preset's pretraining length; a subclass may set its own (cem-dami-c).
@@ -123,6 +130,8 @@ class CEMConfig(ModelConfig):
     handoff_loss: HandoffLoss | None = None
     cost_loss: CostLoss | None = None
     pretrain_loss: PretrainLoss | None = None
+    pretrain_nll_weight: float = Field(0.0, ge=0.0)
+    reset_optimizer_at_switch: bool = False
     backbone: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -149,5 +158,7 @@ class CEMConfig(ModelConfig):
             eta_c=self.eta_c,
             eta_s=self.eta_s,
             us_slots=self.us_slots,
+            pretrain_nll_weight=self.pretrain_nll_weight,
+            reset_optimizer_at_switch=self.reset_optimizer_at_switch,
             **resolved,
         )

@@ -106,12 +106,20 @@ class CEM(MHCHModel):
     def _in_pretraining(self, epoch: int) -> bool:
         return self.settings.uses_cost and epoch <= self.settings.pre_epochs
 
-    def on_epoch_start(self, epoch: int) -> None:
-        """Trainer hook: epochs ``1 .. pre_epochs`` pretrain the cost simulator (docs/design/cem.md D9)."""
+    def on_epoch_start(self, epoch: int) -> bool:
+        """Trainer hook: epochs ``1 .. pre_epochs`` pretrain the cost simulator (docs/design/cem.md D9).
+
+        Returns True (clear the optimiser state) at the first main-phase epoch when
+        ``reset_optimizer_at_switch`` is set (docs/design/cem.md D19), or when the backbone asks.
+        """
         self.pretraining = self._in_pretraining(epoch)
+        s = self.settings
+        switched = s.uses_cost and s.pre_epochs > 0 and epoch == s.pre_epochs + 1
+        reset = s.reset_optimizer_at_switch and switched
         hook = getattr(self.backbone, "on_epoch_start", None)
         if callable(hook):
-            hook(epoch)
+            reset = bool(hook(epoch)) or reset
+        return reset
 
     # ----- forward ------------------------------------------------------------------------
     def forward(self, batch: Batch) -> ModelOutput:
@@ -148,6 +156,10 @@ class CEM(MHCHModel):
             pretrain = cost_pretrain_loss(probs, batch, s.pretrain_loss)
             total = pretrain + user_terms
             parts["cost_pretrain"] = float(pretrain.detach())
+            if s.pretrain_nll_weight:  # docs/design/cem.md D19: keep the handoff signal alive
+                handoff = handoff_loss(probs, batch, s.handoff_loss)
+                total = total + s.pretrain_nll_weight * handoff
+                parts["handoff"] = float(handoff.detach())
         else:
             handoff = handoff_loss(probs, batch, s.handoff_loss)
             total = handoff + user_terms

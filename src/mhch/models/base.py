@@ -98,7 +98,9 @@ class MHCHModel(torch.nn.Module):
     - ``describe()``: what configuration produced this model's outputs, for run records:
       always ``mode`` ("faithful" / "causal", None where the model has no such switch),
       plus whatever the model adds (a CEM model its ``preset`` and ``variant``).
-    - ``on_epoch_start(epoch)``: called by the trainer before each epoch (1-based).
+    - ``on_epoch_start(epoch)``: called by the trainer before each epoch (1-based); returning
+      True asks the trainer to clear the optimiser's state (moments, step count) before the
+      epoch, e.g. when a training phase changes (docs/design/cem.md D19).
     """
 
     is_causal: bool = False
@@ -110,8 +112,10 @@ class MHCHModel(torch.nn.Module):
     def describe(self) -> dict[str, Any]:
         return {"mode": None}
 
-    def on_epoch_start(self, epoch: int) -> None:
-        """No-op by default; CEM switches between its pretraining and main phases here."""
+    def on_epoch_start(self, epoch: int) -> bool:
+        """No-op by default (keep the optimiser state); CEM switches between its pretraining
+        and main phases here."""
+        return False
 
     def forward(self, batch: Batch) -> ModelOutput:  # pragma: no cover - abstract
         raise NotImplementedError

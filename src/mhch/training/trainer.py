@@ -383,7 +383,9 @@ def _run_epoch(run: _Run, train: Sequence[Dialogue], epoch: int, steps: int, bar
     config = run.config
     assert config.epochs is not None and config.batch_size is not None
     started = time.perf_counter()
-    run.model.on_epoch_start(epoch)
+    if run.model.on_epoch_start(epoch):
+        # The model's phase changed (models/base.py contract): Adam restarts from a clean state.
+        run.optimizer.state.clear()
     bar.progress.reset(bar.task, total=steps, description=f"epoch {epoch}/{config.epochs}")
     dialogues, order = _epoch_dialogues(
         train, epoch_order(len(train), config.seed, epoch), config.dami_shuffle_bug
