@@ -164,8 +164,9 @@ def test_resume_after_interruption_matches_uninterrupted(
 class _HookedLogReg(LogisticRegression):
     seen: list[int] = []
 
-    def on_epoch_start(self, epoch: int) -> None:
+    def on_epoch_start(self, epoch: int) -> bool:
         _HookedLogReg.seen.append(epoch)
+        return False
 
 
 HOOKED_SPEC = ModelSpec(
