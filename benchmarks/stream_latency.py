@@ -101,6 +101,23 @@ def _fresh_model(args: argparse.Namespace) -> tuple[torch.nn.Module, list[Dialog
     return model, list(dialogues)
 
 
+def _warm_kernels(model: torch.nn.Module, dialogues: list[Dialogue]) -> None:
+    """What the service's start-up does (``HandoffPredictor.warm_up``): one utterance of every
+    token length through the stream. A checkout from before mhch.serving.warmup gets the same
+    lengths from the test dialogues, so before/after comparisons warm alike."""
+    features = dialogues[0].utterances[0].features.keys()
+    try:
+        from mhch.serving.warmup import warm_stream_kernels
+    except ImportError:
+        truncation = model.truncation
+        by_length = {len(u.token_ids or []): u for d in dialogues for u in d.utterances}
+        with torch.no_grad():
+            for u in by_length.values():
+                model.stream_step(model.init_stream(), collate([Dialogue("w", [u])], truncation))
+        return
+    warm_stream_kernels(model, model.truncation, features)
+
+
 def model_step_report(args: argparse.Namespace) -> dict:
     """Per-utterance ``collate`` and ``stream_step`` times of one model on real dialogues.
 
@@ -110,6 +127,8 @@ def model_step_report(args: argparse.Namespace) -> dict:
     """
     model, dialogues = _fresh_model(args)
     truncation = model.truncation
+    if not args.cold_kernels:
+        _warm_kernels(model, dialogues)
     steps: list[float] = []
     step_cpu: list[float] = []
     collates: list[float] = []
@@ -221,6 +240,11 @@ def main() -> None:
     parser.add_argument("--params", default="{}", help="with --model: model parameters as JSON")
     parser.add_argument("--warm-up", type=int, default=2, help="with --model: untimed conversations")
     parser.add_argument("--profile", action="store_true", help="with --model: print a torch.profiler table")
+    parser.add_argument(
+        "--cold-kernels",
+        action="store_true",
+        help="with --model: skip the service's kernel warm-up (every utterance length once)",
+    )
     parser.add_argument("--conversations", type=int, default=20)
     parser.add_argument(
         "--length", type=int, default=30, help="utterances per conversation (capped by the model)"

@@ -52,7 +52,17 @@ from mhch.models.layers import (
     require_causal,
 )
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
-from mhch.models.stream_ops import bilstm_row, lstm_cell_step, lstm_cell_steps, own_rows, padded
+from mhch.models.stream_ops import (
+    STREAM_TABLE_LIMIT,
+    ProjectionCache,
+    bilstm_row,
+    bilstm_row_from_gates,
+    input_gate_weights,
+    lstm_cell_step,
+    lstm_cell_steps,
+    own_rows,
+    padded,
+)
 
 SENTIMENT_DIM = 1  # one scalar per utterance
 CAUSAL_LEAK = "DAMI's context attention sees later utterances"  # why faithful mode cannot stream
@@ -92,6 +102,23 @@ class DamiStreamState:
     @property
     def position(self) -> int:
         return int(self.utterance_vectors.shape[0])
+
+
+@dataclass(frozen=True)
+class _StreamTables:
+    """Every linear map of the word input x = [e ; PE ; POS one-hot] that the stream step needs
+    (both directions' input gates, then the customer and agent attention keys: K rows), split
+    by x's three parts so that a token's projection is three lookups (eval mode only):
+    tokens [V, K] (the bias folded in), positions [token_slots, K], pos [pos_dim, K].
+    PE is zeroed wherever a token's embedding is exactly 0 (``_word_inputs``): ``keeps_pe``
+    [V] is 1 for an embedding with no zero and 0 for an all-zero one (out-of-vocabulary rows
+    of shipped vectors); ``partly_zero`` [V] marks the rest, which take the direct path."""
+
+    tokens: torch.Tensor
+    positions: torch.Tensor
+    pos: torch.Tensor
+    keeps_pe: torch.Tensor
+    partly_zero: torch.Tensor
 
 
 def sinusoidal_positions(width: int, dim: int) -> torch.Tensor:
@@ -165,6 +192,7 @@ class DAMI(MHCHModel):
         for layer in (self.matching, self.combine, self.output_layer):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
+        self._stream_tables: ProjectionCache[_StreamTables | None] = ProjectionCache()
 
     # ------------------------------------------------------------------ offline forward
 
@@ -280,10 +308,16 @@ class DAMI(MHCHModel):
         return torch.cat([emb, pe, pos], dim=-1)
 
     def _branch_scores(self, words: torch.Tensor, difficulty: torch.Tensor, customer: bool) -> torch.Tensor:
+        branch = self.customer_attention if customer else self.agent_attention
+        return self._scores_of_keys(branch(words), difficulty, customer)
+
+    def _scores_of_keys(
+        self, projected: torch.Tensor, difficulty: torch.Tensor, customer: bool
+    ) -> torch.Tensor:
+        """Word-attention logits from the role's projection W x + b of each token."""
+        keys = torch.tanh(projected) * difficulty[..., None]
         if customer:
-            keys = torch.tanh(self.customer_attention(words)) * difficulty[..., None]
             return keys @ self.customer_query
-        keys = torch.tanh(self.agent_attention(words)) * difficulty[..., None]
         return torch.relu(keys @ self.agent_query)
 
     def _attend_real_tokens(
@@ -451,16 +485,56 @@ class DAMI(MHCHModel):
         if n == 0:  # D3: zero BiLSTM outputs and state, so a zero attended vector
             empty = self.context_weight.new_zeros(1, 2 * cfg.rnn_dim)  # the model's dtype, not the input's
             return self._utterance_vector(empty, empty, sentiment)
-        token_ids = inputs.token_ids[:, :n]
-        words = self._word_inputs(token_ids, inputs.pos_ids[:, :n])[0]  # [n, W]
-        outputs, final = bilstm_row(self.utterance_encoder, words)
+        token_ids, pos_ids = inputs.token_ids[0, :n], inputs.pos_ids[0, :n]
         difficulty = 1.0 - inputs.term_frequency[0, :n]
-        scores = self._branch_scores(words, difficulty, bool(inputs.is_customer[0]))
+        customer = bool(inputs.is_customer[0])
+        tables = None if self.training else self._stream_tables.get(self._table_sources(), self._build_tables)
+        if tables is not None and not bool(tables.partly_zero[token_ids].any()):
+            # x's projections as lookups: the encoder never reads W_ih (docs/serving.md)
+            pe = tables.positions[:n] * tables.keeps_pe.index_select(0, token_ids)[:, None]
+            projected = tables.tokens.index_select(0, token_ids) + pe + tables.pos.index_select(0, pos_ids)
+            gates = 4 * cfg.rnn_dim
+            columns = projected[:, : 2 * gates].T.contiguous()  # [8H, n]: one W_ih per direction
+            outputs, final = bilstm_row_from_gates(self.utterance_encoder, columns[:gates], columns[gates:])
+            keys = projected[:, 2 * gates :].chunk(2, dim=1)[0 if customer else 1]  # [n, 2H]
+            scores = self._scores_of_keys(keys, difficulty, customer)
+        else:
+            words = self._word_inputs(token_ids[None], pos_ids[None])[0]  # [n, W]
+            outputs, final = bilstm_row(self.utterance_encoder, words)
+            scores = self._branch_scores(words, difficulty, customer)
         # Padding's finite-fill logits get softmax weight exactly 0 offline: the real tokens suffice.
         attended = torch.softmax(scores, dim=-1) @ outputs
         if not cfg.single_branch_attention:
             attended = attended + outputs.sum(dim=0) / cfg.token_slots
         return self._utterance_vector(attended[None], final[None], sentiment)
+
+    def _table_sources(self) -> list[torch.Tensor]:
+        enc = self.utterance_encoder
+        return [
+            self.embedding.weight,
+            self.positions,
+            *enc.forward_rnn._flat_weights,  # type: ignore[list-item]
+            *enc.backward_rnn._flat_weights,  # type: ignore[list-item]
+            self.customer_attention.weight,
+            self.customer_attention.bias,
+            self.agent_attention.weight,
+            self.agent_attention.bias,
+        ]
+
+    def _build_tables(self) -> _StreamTables | None:
+        gate_weight, gate_bias = input_gate_weights(self.utterance_encoder)
+        weight = torch.cat([gate_weight, self.customer_attention.weight, self.agent_attention.weight])
+        bias = torch.cat([gate_bias, self.customer_attention.bias, self.agent_attention.bias])
+        embeddings, e = self.embedding.weight, self.config.embedding_dim
+        if embeddings.shape[0] * weight.shape[0] > STREAM_TABLE_LIMIT:
+            return None  # a vocabulary this large streams on the direct path
+        return _StreamTables(
+            tokens=torch.addmm(bias, embeddings, weight[:, :e].T),
+            positions=self.positions @ weight[:, e : 2 * e].T,
+            pos=weight[:, 2 * e :].T.contiguous(),
+            keeps_pe=(embeddings != 0).all(dim=1).to(embeddings.dtype),
+            partly_zero=(embeddings == 0).any(dim=1) & (embeddings != 0).any(dim=1),
+        )
 
     @property
     def truncation(self) -> Truncation:

@@ -56,9 +56,12 @@ def check_id_range(
     """Refuse ids outside [0, limit) in the flat per-utterance rows ``ids`` [N, L] of ``batch``,
     naming the dialogue and utterance of the first bad one (an index error deep inside an
     embedding says neither)."""
-    bad = (ids < 0) | (ids >= limit)
-    if not bool(bad.any()):
+    if ids.numel() == 0:
         return
+    low, high = torch.aminmax(ids)  # one pass: this runs on every live utterance
+    if int(low) >= 0 and int(high) < limit:
+        return
+    bad = (ids < 0) | (ids >= limit)
     row = int(bad.any(dim=1).nonzero()[0])
     b, t = (int(i) for i in batch.mask.nonzero()[row])
     value = int(ids[row][bad[row]][0])

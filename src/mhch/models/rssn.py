@@ -55,7 +55,17 @@ from mhch.models.layers import (
     require_causal,
 )
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, register
-from mhch.models.stream_ops import bilstm_row, lstm_cell_step, lstm_cell_steps, own_rows, padded
+from mhch.models.stream_ops import (
+    STREAM_TABLE_LIMIT,
+    ProjectionCache,
+    bilstm_row,
+    bilstm_row_from_gates,
+    input_gate_weights,
+    lstm_cell_step,
+    lstm_cell_steps,
+    own_rows,
+    padded,
+)
 
 FORGET_BIAS = 1.0  # TF LSTMCell / BasicLSTMCell default
 LAYER_NORM_EPS = 1e-8  # the original's hand-written LayerNorm (biased variance)
@@ -149,6 +159,20 @@ class WordAttention(nn.Module):
         denominator = _sum_in_order(expo, dim=1) + pad_mass
         weights = expo / denominator.masked_fill(denominator == 0, 1.0)[:, None]
         return self.pool(weights, outputs)
+
+    def forward_row(self, outputs: torch.Tensor, token_slots: int) -> torch.Tensor:
+        """:meth:`forward` for one utterance's encoder outputs [n, D], n >= 1, all real (the
+        stream step): [1, D], equal up to rounding, without the batch's masks."""
+        logits = self.logits(outputs)  # [n]
+        top = logits.max()
+        pad_mass = None
+        if not self.masked:
+            pad_logit = torch.tanh(self.bias) @ self.context
+            top = torch.maximum(top, pad_logit)
+            pad_mass = (token_slots - outputs.shape[0]) * torch.exp(pad_logit - top)
+        expo = torch.exp(logits - top)
+        denominator = expo.sum() if pad_mass is None else expo.sum() + pad_mass
+        return ((expo / denominator) @ outputs)[None]
 
     def forward_flat(self, outputs: torch.Tensor, flat: FlatTokens, token_slots: int) -> torch.Tensor:
         """:meth:`forward` on flat encoder outputs [n, D] -> [N, D]; the sums are the same
@@ -345,6 +369,8 @@ class RSSN(MHCHModel):
         # (docs/design/rssn.md D11).
         positions = torch.arange(c.slots, dtype=torch.float32)
         self.register_buffer("position_weights", torch.softmax(positions, dim=0), persistent=False)
+        # every token's input gates of both encoder directions [V, 8H], for the eval-mode stream step
+        self._stream_gates: ProjectionCache[torch.Tensor | None] = ProjectionCache()
 
     @property
     def truncation(self) -> Truncation:
@@ -683,12 +709,27 @@ class RSSN(MHCHModel):
         if n == 0:
             vectors = self.pool_weight.new_zeros(1, 4 * self.config.rnn_dim)
         else:
-            embedded = self.embedding_dropout(self.embedding(utterance.token_ids[0, :n]))  # all real
-            outputs, final = bilstm_row(self.token_encoder, embedded)
-            lengths = utterance.token_lengths[:1]
-            attended = self.word_attention(outputs[None], lengths, self.config.token_slots)
+            token_ids = utterance.token_ids[0, :n]
+            table = None if self.training else self._stream_gates.get(self._gate_sources(), self._build_gates)
+            if table is not None:  # the gates as lookups: the encoder never reads W_ih (docs/serving.md)
+                gates = table.index_select(0, token_ids).T.contiguous()  # [8H, n]
+                outputs, final = bilstm_row_from_gates(self.token_encoder, *gates.chunk(2))
+            else:
+                embedded = self.embedding_dropout(self.embedding(token_ids))  # all real
+                outputs, final = bilstm_row(self.token_encoder, embedded)
+            attended = self.word_attention.forward_row(outputs, self.config.token_slots)
             vectors = torch.cat([attended, final[None]], dim=-1)
         return self._finish_utterances(vectors)
+
+    def _gate_sources(self) -> list[torch.Tensor]:
+        fw, bw = self.token_encoder.forward_rnn, self.token_encoder.backward_rnn
+        return [self.embedding.weight, *fw._flat_weights, *bw._flat_weights]  # type: ignore[list-item]
+
+    def _build_gates(self) -> torch.Tensor | None:
+        weight, bias = input_gate_weights(self.token_encoder)
+        if self.embedding.weight.shape[0] * weight.shape[0] > STREAM_TABLE_LIMIT:
+            return None  # a vocabulary this large streams on the direct path
+        return torch.addmm(bias, self.embedding.weight, weight.T)
 
 
 def build(config: ModelConfig, data: DataInfo) -> RSSN:

@@ -8,7 +8,8 @@ Only the streaming paths use this module; the offline forward never does.
 
 from __future__ import annotations
 
-from typing import cast
+from collections.abc import Callable, Sequence
+from typing import Generic, TypeVar, cast
 
 import torch
 from torch import nn
@@ -40,6 +41,76 @@ def bilstm_row(encoder: PackedBiLSTM, inputs: torch.Tensor) -> tuple[torch.Tenso
         outputs = torch.cat([fw_out, bw_out.flip(0)], dim=-1)
         final = torch.cat([fw_h[0], bw_h[0]])
     return encoder.output_dropout(outputs), final
+
+
+def bilstm_row_from_gates(
+    encoder: PackedBiLSTM, forward_gates: torch.Tensor, backward_gates: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`bilstm_row` in eval mode when each token's input gates are already known:
+    ``forward_gates`` / ``backward_gates`` [4H, L] (contiguous) hold W_ih x_k + b_ih + b_hh of
+    each direction for token k (:class:`ProjectionCache` tables make them a lookup).
+
+    The LSTM kernel then never reads W_ih. It still computes an input projection, so it is
+    given one that is exact: inputs e_k (the identity [L, L]) and the gates as its W_ih, and
+    W_ih e_k is exactly column k. For a 452-wide input this halves the call (docs/serving.md).
+    """
+    length = forward_gates.shape[1]
+    identity = torch.eye(length, dtype=forward_gates.dtype, device=forward_gates.device)[:, None, :]
+    h = encoder.hidden_size
+    recurrent = [_weights(encoder.forward_rnn)[1], _weights(encoder.backward_rnn)[1]]  # W_hh of each
+    weights = [forward_gates, recurrent[0], backward_gates, recurrent[1]]
+    zeros = forward_gates.new_zeros(2, 1, h)
+    outputs, last, _ = torch.lstm(identity, (zeros, zeros), weights, False, 1, 0.0, False, True, False)
+    return outputs[:, 0], last[:, 0].reshape(2 * h)
+
+
+def input_gate_weights(encoder: PackedBiLSTM) -> tuple[torch.Tensor, torch.Tensor]:
+    """(W_ih of both directions stacked [8H, D], their b_ih + b_hh [8H]): the linear map from a
+    token's encoder input to its :func:`bilstm_row_from_gates` gates."""
+    (fw_ih, _, fw_bih, fw_bhh), (bw_ih, _, bw_bih, bw_bhh) = (
+        _weights(encoder.forward_rnn),
+        _weights(encoder.backward_rnn),
+    )
+    weight = torch.cat([fw_ih, bw_ih])
+    bias = torch.cat([fw_bih + fw_bhh, bw_bih + bw_bhh])
+    return weight, bias
+
+
+Table = TypeVar("Table")
+
+# Most entries (vocabulary x projected width) a ProjectionCache table may hold: 256 MB of float32.
+STREAM_TABLE_LIMIT = 1 << 26
+
+
+class ProjectionCache(Generic[Table]):
+    """Tables of linear maps of per-token inputs (a vocabulary's input gates, say) that a
+    model's eval-mode stream step looks up instead of multiplying, rebuilt whenever a
+    parameter they derive from changed: another tensor, device or dtype, or an in-place update
+    (an optimiser step bumps a tensor's version counter). Kept outside the state dict.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple[object, ...] | None = None
+        self._table: Table | None = None
+
+    def get(self, sources: Sequence[torch.Tensor], build: Callable[[], Table]) -> Table:
+        key = tuple((t.data_ptr(), t.device, t.dtype, _version(t)) for t in sources)
+        if self._table is None or key != self._key:
+            with torch.inference_mode():
+                self._table = build()
+            self._key = key
+        return self._table
+
+    def __getstate__(self) -> dict[str, object]:
+        return {}  # a copied or pickled model rebuilds its tables on first use
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__init__()  # type: ignore[misc]
+
+
+def _version(t: torch.Tensor) -> int:
+    # inference tensors have no version counter; they cannot change outside inference mode
+    return -1 if t.is_inference() else t._version
 
 
 def _weights(lstm: nn.LSTM) -> list[torch.Tensor]:

@@ -79,6 +79,7 @@ from mhch.serving.errors import (
 from mhch.serving.inputs import UtteranceChecker
 from mhch.serving.stepper import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Stepper
 from mhch.serving.stepper import Job as _Job
+from mhch.serving.warmup import warm_stream_kernels
 
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
@@ -244,8 +245,9 @@ class HandoffPredictor:
         return self.model
 
     def warm_up(self) -> None:
-        """Load lazy resources (jieba dictionaries, SnowNLP models, torch kernels) now, so
-        the first live request is not the slow one. Keeps no state."""
+        """Load lazy resources (jieba dictionaries, SnowNLP models, torch kernels for every
+        utterance length: mhch.serving.warmup) now, so the first live request is not the slow
+        one. Keeps no state."""
         if self.vocab is not None:
             utterances = [self.make_utterance(Role.CUSTOMER, text=t) for t in ("你好，在吗", "hello")]
         else:
@@ -262,6 +264,8 @@ class HandoffPredictor:
             if self._batched is not None:  # the batched step's kernels too
                 pair = collate([Dialogue(f"warm-up-{i}", utterances[:1]) for i in range(2)], self.truncation)
                 self._batched.stream_step_many([self._stream.init_stream()] * 2, pair)
+            # every utterance length once: the LSTM kernel compiles a primitive per length
+            warm_stream_kernels(self._stream, self.truncation, self._inputs.required)
 
     def make_utterance(
         self,
