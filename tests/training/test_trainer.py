@@ -432,3 +432,15 @@ def test_utterances_past_the_slot_count_are_counted_and_said(
     line = next(x for x in out.splitlines() if x.startswith("note: dami has 3 utterance slots"))
     assert f"train {train_counts['dialogues']} of {train_counts['total_dialogues']} dialogues" in line
     assert ("sliding window" in line) == (mode == "causal") and ("not causal" in line) == (mode == "faithful")
+
+
+def test_a_selection_metric_the_data_cannot_give_is_refused_before_training(
+    tiny_jsonl: Path, tmp_path: Path
+) -> None:
+    """RSSN selects on satisfaction Macro-F1; on data without satisfaction labels the run used
+    to train a whole epoch and then fail at selection."""
+    config = RunConfig(model="rssn", data=str(tiny_jsonl), epochs=1, model_params={"rnn_dim": 4})
+    refused = r"rssn selects its epoch on .*satisfaction labels, and the data carry none"
+    with pytest.raises(ValueError, match=refused):
+        train_run(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "epochs.jsonl").exists()

@@ -14,6 +14,16 @@ import torch
 SELECTION_START = 0.0  # docs/design/dami.md D11: the originals' best-so-far starts at 0
 
 
+# Prefixes of the validation metrics that exist only where the data carry those labels.
+LABELLED_METRICS = {"satisfaction_": "dialogue satisfaction", "sentiment_": "utterance sentiment"}
+
+
+def labels_to_select_on(selection_metric: str) -> list[str]:
+    """The auxiliary labels the validation data must carry for ``selection_metric`` to exist."""
+    keys = [key.strip() for key in selection_metric.split("+")]
+    return [what for prefix, what in LABELLED_METRICS.items() if any(k.startswith(prefix) for k in keys)]
+
+
 def selection_value(metrics: dict[str, float], selection_metric: str) -> float:
     """The metric (or '+'-joined sum of metrics) an epoch is selected by."""
     total = 0.0

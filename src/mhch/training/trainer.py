@@ -40,7 +40,7 @@ from mhch.data.batching import Truncation, beyond_limit, iterate_batches
 from mhch.data.schema import Dialogue
 from mhch.evaluation.evaluate import degenerate, evaluate, metrics_from_predictions, predict
 from mhch.models.base import MHCHModel, is_masked_lm
-from mhch.models.registry import MissingLabelsError
+from mhch.models.registry import DataInfo, MissingLabelsError
 from mhch.training.checkpoint import (
     load_checkpoint,
     read_json,
@@ -67,7 +67,7 @@ from mhch.training.rundir import (
     is_complete,
     run_lock,
 )
-from mhch.training.selection import Selection, selection_value
+from mhch.training.selection import Selection, labels_to_select_on, selection_value
 from mhch.training.word_vectors import resolve_word_vectors
 
 
@@ -370,6 +370,22 @@ def _resume(run: _Run) -> None:
         save_weights(run_dir / BEST_WEIGHTS, run.selection.state)
 
 
+def _check_selection_labels(model: str, metric: str, info: DataInfo, dataset: str) -> None:
+    """Refuse before the first epoch, not after it, a run whose selection metric the data cannot
+    give (RSSN selects on satisfaction Macro-F1, which Clothing has no labels for)."""
+    available = {
+        "dialogue satisfaction": info.has_satisfaction,
+        "utterance sentiment": info.has_sentiment_labels,
+    }
+    missing = [what for what in labels_to_select_on(metric) if not available[what]]
+    if missing:
+        raise ValueError(
+            f"dataset {dataset!r}: {model} selects its epoch on {metric}, which needs "
+            f"{' and '.join(missing)} labels, and the data carry none; use a dataset with them "
+            "(makeup2 has satisfaction and utterance sentiment)"
+        )
+
+
 def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
     """Seed, prepare the data, build the model and optimiser, write the run files, resume."""
     assert config.lr is not None and config.weight_decay is not None
@@ -380,6 +396,7 @@ def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
         model, model_config = build_model(config.model, config.model_params, data.data_info)
     except MissingLabelsError as err:
         raise ValueError(f"dataset {data.dataset_name!r}: {err}") from None
+    _check_selection_labels(config.model, defaults.selection_metric, data.data_info, data.dataset_name)
     # Statistics of the training part only (models/base.py contract); before _resume, which
     # restores the same values from the checkpoint.
     model.fit_training_part(data.split.train)
