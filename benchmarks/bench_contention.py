@@ -33,7 +33,10 @@ contention (the larger of the two loops' wall ratios) within noise (``--toleranc
 A grid ratio well above it means the runs slow each other down beyond what the hardware imposes
 (oversubscribed threads, lock contention, shared files). Wall ratios above the CPU ratios mean a
 process waited for a core: other load on the machine; the load average is printed at the start and
-the end. Take the real numbers on an otherwise idle machine.
+the end, and a note names every measurement whose wall time exceeds its CPU time by 25%. The same
+criterion by CPU seconds (the runs' CPU ratio against the loops' CPU ratios) is printed beside it:
+other load moves it less, so under load it is the one to read. Take the real numbers on an otherwise
+idle machine.
 
 Usage:
     python benchmarks/bench_contention.py [--data-dir DIR] [--model rssn] [--data makeup2]
@@ -402,16 +405,23 @@ def verdict(
     machine: dict[str, Any] | None, grid: dict[str, Any] | None, tolerance: float
 ) -> dict[str, Any] | None:
     """The issue's criterion: the grid's per-run epoch ratio at most the machine's contention
-    (the larger loop wall ratio), times 1 + tolerance."""
+    (the larger loop wall ratio), times 1 + tolerance. Beside it the same by CPU seconds (the
+    runs' whole CPU time against the loops' CPU ratios), which other load on the machine moves
+    less: a process waiting for a core costs wall time, not CPU time."""
     if machine is None or grid is None:
         return None
     bound = max(machine["summary"][kind]["ratio_wall"] for kind in LOOPS)
     observed = grid["summary"]["epoch_mean_s_ratio"]
+    cpu_bound = max(machine["summary"][kind]["ratio_cpu"] for kind in LOOPS)
+    cpu_observed = grid["summary"]["cpu_s_ratio"]
     return {
         "grid_epoch_ratio": observed,
         "machine_contention": bound,
         "tolerance": tolerance,
         "holds": bool(observed <= bound * (1 + tolerance)),
+        "grid_cpu_ratio": cpu_observed,
+        "machine_cpu_contention": cpu_bound,
+        "holds_cpu": bool(cpu_observed <= cpu_bound * (1 + tolerance)),
     }
 
 
@@ -540,6 +550,12 @@ def print_report(payload: dict[str, Any]) -> None:
             f"criterion {word}: 2-worker epoch ratio {v['grid_epoch_ratio']:.3f} vs machine contention "
             f"{v['machine_contention']:.3f} (the larger loop wall ratio; "
             f"tolerance {100 * v['tolerance']:.0f}%)",
+            highlight=False,
+        )
+        word = "holds" if v["holds_cpu"] else "does NOT hold"
+        console.print(
+            f"by CPU seconds it {word}: 2-worker run CPU ratio {v['grid_cpu_ratio']:.3f} vs the loops' "
+            f"CPU ratio {v['machine_cpu_contention']:.3f}",
             highlight=False,
         )
 

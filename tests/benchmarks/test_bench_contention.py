@@ -52,9 +52,16 @@ def test_overlap_and_verdict(bench: ModuleType) -> None:
     assert bench.overlap([{"start": 0, "end": 10}, {"start": 0, "end": 10}]) == 1.0
     assert bench.overlap([{"start": 0, "end": 10}, {"start": 5, "end": 15}]) == 0.5
     assert bench.overlap([{"start": 0, "end": 1}, {"start": 2, "end": 3}]) == 0.0
-    machine = {"summary": {"matmul": {"ratio_wall": 1.02}, "memory": {"ratio_wall": 1.10}}}
-    grid = {"summary": {"epoch_mean_s_ratio": 1.14}}
-    assert bench.verdict(machine, grid, 0.05)["holds"]  # 1.14 <= 1.10 * 1.05
+    machine = {
+        "summary": {
+            "matmul": {"ratio_wall": 1.02, "ratio_cpu": 1.01},
+            "memory": {"ratio_wall": 1.10, "ratio_cpu": 1.03},
+        }
+    }
+    grid = {"summary": {"epoch_mean_s_ratio": 1.14, "cpu_s_ratio": 1.09}}
+    loose = bench.verdict(machine, grid, 0.05)
+    assert loose["holds"] and not loose["holds_cpu"]  # 1.14 <= 1.10 * 1.05; 1.09 > 1.03 * 1.05
+    assert loose["machine_contention"] == 1.10 and loose["machine_cpu_contention"] == 1.03
     assert not bench.verdict(machine, grid, 0.0)["holds"]
     assert bench.verdict(None, grid, 0.05) is None
 
@@ -92,7 +99,7 @@ def test_both_parts_end_to_end(bench: ModuleType, tmp_path: Path, capsys: pytest
     # the same cell in both setups: one run name per seed
     assert [r["run"] for r in grid["alone"]] == [r["run"] for r in grid["jobs2"]]
     assert 0.0 <= grid["summary"]["overlap"] <= 1.0
-    assert set(payload["verdict"]) == {"grid_epoch_ratio", "machine_contention", "tolerance", "holds"}
+    assert {"grid_epoch_ratio", "machine_contention", "holds", "holds_cpu"} <= set(payload["verdict"])
     assert payload["load_start"] and payload["load_end"] and payload["torch"]
     assert payload["work_dir"] is None  # without --keep the run directories are removed
     printed = capsys.readouterr().out
