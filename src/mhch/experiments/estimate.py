@@ -2,8 +2,10 @@
 
 A run costs epochs x (training steps x seconds per step + validation dialogues x seconds per
 evaluated dialogue) + test dialogues x seconds per evaluated dialogue + a fixed start-up
-(process, imports, data). Steps per epoch come from the run's real split: ceil(train / batch
-size), capped by max_steps_per_epoch. The two per-unit costs come from one of:
+(process, imports, data), plus, for a masked-LM model (BERT rows), its pretraining phase:
+passes x MLM steps per pass x seconds per MLM step (calibrated only). Steps per epoch come
+from the run's real split: ceil(train / batch size), capped by max_steps_per_epoch. The two
+per-unit costs come from one of:
 
 - ``calibrated``: a few real training steps and evaluations of each distinct model setting,
   timed here with one torch thread (what each worker gets), in this process's CPU time: on a
@@ -22,7 +24,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from mhch.data.schema import Dialogue
 from mhch.experiments.grid import GridRun
+from mhch.experiments.progress import format_duration
 from mhch.training.config import RunConfig
 
 # Seconds per training step at the default dims, per model family, and the batch size they were
@@ -43,6 +47,8 @@ CALIBRATION_STEPS = 2  # timed steps after one warm-up step
 class UnitCost:
     step_seconds: float  # one training step at the run's batch size
     eval_dialogue_seconds: float
+    pretraining_seconds: float = 0.0  # a masked-LM model's whole MLM phase, once per run
+    pretraining_steps: int = 0  # passes x steps of that phase
 
 
 @dataclass(frozen=True)
@@ -96,7 +102,8 @@ def family(model: str) -> str:
 
 def _cost_key(config: RunConfig) -> str:
     params = {k: v for k, v in config.model_params.items() if k not in ("eta_c", "eta_s")}
-    return f"{config.model}|{config.data}|{sorted(params.items())!r}|{config.batch_size}"
+    # extra_train changes a masked-LM model's pretraining corpus, so its cost
+    return f"{config.model}|{config.data}|{sorted(params.items())!r}|{config.batch_size}|{config.extra_train}"
 
 
 def table_cost(config: RunConfig) -> UnitCost | None:
@@ -145,11 +152,48 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
         started = time.process_time()
         evaluate(model, sample, truncation, config.threshold)
         eval_seconds = (time.process_time() - started) / max(1, len(sample))
+        pretraining = _calibrate_pretraining(model, data.pretraining_dialogues, truncation.max_tokens, steps)
     finally:
         torch.set_num_threads(threads)
     step = sum(times) / len(times) if times else 0.0
     sizes = SplitSizes(len(data.training_dialogues), len(data.split.validation), len(data.split.test))
-    return UnitCost(step, eval_seconds), sizes
+    return UnitCost(step, eval_seconds, *pretraining), sizes
+
+
+def _calibrate_pretraining(
+    model: object, dialogues: Sequence[Dialogue], max_tokens: int | None, steps: int
+) -> tuple[float, int]:
+    """(seconds, steps) of a masked-LM model's MLM phase: ``steps`` timed MLM steps (after one
+    warm-up) at its MLM batch size, times its passes x steps per pass; (0, 0) for other models."""
+    import torch
+
+    from mhch.models.base import is_masked_lm
+    from mhch.training.pretraining import mlm_corpus, pad_rows
+
+    if not is_masked_lm(model):
+        return 0.0, 0
+    settings = model.masked_lm_settings()
+    corpus = mlm_corpus(dialogues, max_tokens)
+    if settings.epochs == 0 or not corpus:
+        return 0.0, 0
+    per_pass = math.ceil(len(corpus) / settings.batch_size)
+    if settings.max_steps_per_epoch is not None:
+        per_pass = min(per_pass, settings.max_steps_per_epoch)
+    assert isinstance(model, torch.nn.Module)
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    generator = torch.Generator().manual_seed(0)
+    times = []
+    for i in range(min(steps + 1, per_pass)):
+        ids, lengths = pad_rows(corpus[i * settings.batch_size : (i + 1) * settings.batch_size])
+        started = time.process_time()
+        loss = model.masked_lm_loss(ids, lengths, generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if i > 0 or per_pass == 1:
+            times.append(time.process_time() - started)
+    total_steps = settings.epochs * per_pass
+    return total_steps * sum(times) / len(times), total_steps
 
 
 def split_sizes(config: RunConfig) -> SplitSizes:
@@ -169,7 +213,17 @@ def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[i
         steps = min(steps, config.max_steps_per_epoch)
     per_epoch = steps * cost.step_seconds + sizes.validation * cost.eval_dialogue_seconds
     seconds = epochs * per_epoch + sizes.test * cost.eval_dialogue_seconds + STARTUP_SECONDS
+    seconds += cost.pretraining_seconds
     return epochs, steps, seconds
+
+
+def _has_pretraining(model: str) -> bool:
+    from mhch.catalog import get_spec
+
+    try:
+        return bool(get_spec(model).masked_lm)
+    except KeyError:
+        return False
 
 
 def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True) -> GridEstimate:
@@ -190,7 +244,17 @@ def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True
                 if cost is None:
                     notes.append(f"no timing figure for model {config.model!r}; counted as 0 s per step")
                     cost = UnitCost(0.0, 0.0)
+                elif _has_pretraining(config.model):
+                    notes.append(
+                        f"{config.model}: its masked-LM pretraining is not counted (calibrate to count it)"
+                    )
                 costs[key] = cost
+            if costs[key].pretraining_steps:
+                notes.append(
+                    f"{config.model}{' with ' + config.extra_train if config.extra_train else ''}: "
+                    f"includes a masked-LM phase of {costs[key].pretraining_steps} steps, about "
+                    f"{format_duration(costs[key].pretraining_seconds)} per run"
+                )
         if size_key not in sizes:
             sizes[size_key] = split_sizes(config)
         epochs, steps, seconds = run_seconds(config, costs[key], sizes[size_key])

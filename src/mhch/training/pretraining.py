@@ -80,7 +80,7 @@ def pretraining_meta(
     }
 
 
-def _pad(rows: list[list[int]]) -> tuple[torch.Tensor, torch.Tensor]:
+def pad_rows(rows: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Tensor]:
     width = max(len(r) for r in rows)
     ids = torch.zeros(len(rows), width, dtype=torch.long)
     for i, r in enumerate(rows):
@@ -125,7 +125,7 @@ def pretrain_masked_lm(
             if settings.max_steps_per_epoch is not None and steps >= settings.max_steps_per_epoch:
                 break
             rows = [list(sequences[i]) for i in order[start : start + settings.batch_size]]
-            ids, lengths = _pad(rows)
+            ids, lengths = pad_rows(rows)
             loss = model.masked_lm_loss(ids.to(device), lengths.to(device), generator)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"MLM loss became {float(loss)} at pass {epoch}, step {steps + 1}")
