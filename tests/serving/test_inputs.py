@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -51,3 +52,39 @@ def test_dialogue_errors_name_the_utterance_and_features_are_checked() -> None:
         checker.make_dialogue([bad_pos])
     with pytest.raises(InvalidUtteranceError, match="'sentiment_score' must be a finite number"):
         checker.make_utterance("agent", token_ids=[1], features={"pos": [0], "sentiment_score": float("nan")})
+
+
+def test_only_the_features_the_model_reads_are_required() -> None:
+    """A run trained on data with tf, POS and sentiment scores, by a model that reads only POS
+    (DAMI with use_term_frequency=false, use_sentiment=false): requests need POS alone; the
+    other trained features are still accepted and checked."""
+    info = DataInfo(
+        vocab_size=10, has_term_frequency=True, has_pos=True, has_sentiment_score=True, pos_vocab_size=4
+    )
+    checker = UtteranceChecker(None, info, frozenset({"pos"}))
+    assert checker.required == ["pos"]
+    assert checker.make_utterance("agent", token_ids=[1, 2], features={"pos": [0, 3]}).features == {
+        "pos": [0, 3]
+    }
+    with pytest.raises(InvalidUtteranceError, match="needs the per-utterance features pos; missing: pos"):
+        checker.make_utterance("agent", token_ids=[1, 2], features={"tf": [0.1, 0.2]})
+    with pytest.raises(InvalidUtteranceError, match="'tf' must hold scaled term frequencies"):
+        checker.make_utterance("agent", token_ids=[1], features={"pos": [0], "tf": [3.0]})
+    assert UtteranceChecker(None, info, frozenset()).required == []
+    assert UtteranceChecker(None, info, None).required == ["tf", "pos", "sentiment_score"]
+
+
+def test_models_declare_the_features_they_read() -> None:
+    from mhch.catalog import build_model
+
+    info = DataInfo(vocab_size=10, has_term_frequency=True, has_pos=True, has_sentiment_score=True)
+    tiny = {"embedding_dim": 4, "rnn_dim": 4, "dense_dim": 4}
+    dami, _ = build_model("dami", {**tiny, "use_sentiment": False}, info)
+    assert dami.input_features() == {"tf", "pos"}
+    cem, _ = build_model("cem-dami-c", {"backbone": {**tiny, "use_pos": False}}, info)
+    assert cem.input_features() == {"tf", "sentiment_score"}
+    for name in ("rssn", "logreg", "han", "bert", "mt-es"):
+        assert (
+            build_model(name, {}, dataclasses.replace(info, has_satisfaction=True))[0].input_features()
+            == set()
+        )

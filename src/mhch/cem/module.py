@@ -85,6 +85,9 @@ class CEM(MHCHModel):
     def truncation(self) -> Truncation:
         return self.backbone.truncation
 
+    def input_features(self) -> frozenset[str] | None:
+        return self.backbone.input_features()  # CEM's user state reads only the backbone's outputs
+
     @property
     def is_causal(self) -> bool:  # type: ignore[override]
         """Causal only with a causal backbone and a user state that ignores later utterances:

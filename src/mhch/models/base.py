@@ -141,6 +141,12 @@ class MHCHModel(torch.nn.Module):
     def describe(self) -> dict[str, Any]:
         return {"mode": None}
 
+    def input_features(self) -> frozenset[str] | None:
+        """The per-utterance features beyond token ids (``mhch.data.schema.FEATURE_*``) this
+        model reads, so that a service requires only these; None (the default, for a model that
+        does not say): every feature the run was trained with."""
+        return None
+
     def on_epoch_start(self, epoch: int) -> bool:
         """No-op by default (keep the optimiser state); CEM switches between its pretraining
         and main phases here."""

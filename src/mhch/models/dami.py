@@ -41,6 +41,7 @@ from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from mhch.data.batching import Batch, Truncation
+from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY
 from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput, masked_softmax
 from mhch.models.encoders import PackedBiLSTM, dropout_real
 from mhch.models.flat import FlatTokens, segment_sum
@@ -220,6 +221,18 @@ class DAMI(MHCHModel):
         z = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
         z[:, :tmax][batch.mask] = flat
         return z
+
+    def input_features(self) -> frozenset[str]:
+        cfg = self.config
+        return frozenset(
+            name
+            for name, used in (
+                (FEATURE_TERM_FREQUENCY, cfg.use_term_frequency),
+                (FEATURE_POS, cfg.use_pos),
+                (FEATURE_SENTIMENT_SCORE, cfg.use_sentiment),
+            )
+            if used
+        )
 
     def _check_batch(self, batch: Batch) -> None:
         cfg = self.config

@@ -83,6 +83,9 @@ class LogisticRegression(MHCHModel):
     previous_role_weight: nn.Parameter
     position_weights: nn.Parameter
 
+    def input_features(self) -> frozenset[str]:
+        return frozenset()  # token ids and roles only
+
     def __init__(
         self,
         vocab_size: int,

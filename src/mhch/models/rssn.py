@@ -321,6 +321,9 @@ class RSSN(MHCHModel):
 
     position_weights: torch.Tensor  # buffer registered in __init__
 
+    def input_features(self) -> frozenset[str]:
+        return frozenset()  # token ids and roles only
+
     def __init__(self, config: RSSNConfig, vocab_size: int, embeddings: np.ndarray | None = None) -> None:
         super().__init__()
         if vocab_size < 2:

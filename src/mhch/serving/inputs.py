@@ -14,7 +14,7 @@ streaming and ``/score`` always see the same input. Anything else is an
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY, Role, Utterance
@@ -41,11 +41,16 @@ def required_features(data_info: DataInfo) -> list[str]:
 class UtteranceChecker:
     """Turns one request utterance into a model-ready :class:`Utterance`, or refuses it."""
 
-    def __init__(self, vocab: Vocabulary | None, data_info: DataInfo) -> None:
+    def __init__(
+        self, vocab: Vocabulary | None, data_info: DataInfo, model_features: Collection[str] | None = None
+    ) -> None:
+        """``model_features``: the features the model reads (``MHCHModel.input_features``); of
+        those the run was trained with, only these are required. None: all of them."""
         self.vocab = vocab
         self.vocab_size = int(data_info.vocab_size)
         self.pos_vocab_size = int(data_info.pos_vocab_size)
-        self.required = required_features(data_info)
+        self.trained = required_features(data_info)  # accepted (checked, passed on)
+        self.required = [f for f in self.trained if model_features is None or f in model_features]
 
     def make_utterance(
         self,
@@ -111,9 +116,9 @@ class UtteranceChecker:
         if features is not None and not isinstance(features, Mapping):
             raise InvalidUtteranceError("'features' must be an object of feature name -> values")
         features = dict(features or {})
-        extra = sorted(set(features) - set(self.required))
+        extra = sorted(set(features) - set(self.trained))
         if extra:
-            trained = ", ".join(self.required) or "none"
+            trained = ", ".join(self.trained) or "none"
             raise InvalidUtteranceError(
                 f"this model was not trained with the feature(s) {', '.join(map(repr, extra))} "
                 f"(it was trained with: {trained}); leave them out"

@@ -183,7 +183,7 @@ class HandoffPredictor:
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
         self.truncation: Truncation = self.model.truncation  # how every batch for this model is collated
-        self._inputs = UtteranceChecker(run.vocab, run.data_info)
+        self._inputs = UtteranceChecker(run.vocab, run.data_info, self.model.input_features())
         self.vocab = self._inputs.vocab
         self.vocab_size = self._inputs.vocab_size
         self.max_utterances = max_utterances or DEFAULT_MAX_UTTERANCES

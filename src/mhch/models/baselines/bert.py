@@ -246,6 +246,9 @@ class BertStreamState:
 class BertTagger(MHCHModel):
     """The encoder, optionally a dialogue LSTM, a dense softmax layer per utterance."""
 
+    def input_features(self) -> frozenset[str]:
+        return frozenset()  # token ids and roles only
+
     def __init__(self, config: BertConfig, name: str, vocab_size: int) -> None:
         super().__init__()
         c = config

@@ -38,6 +38,9 @@ class MultiTaskTagger(MHCHModel):
     name = "multi-task model"  # for messages
     leak = "the model reads later utterances"  # why a faithful model cannot stream
 
+    def input_features(self) -> frozenset[str]:
+        return frozenset()  # token ids and roles only
+
     def __init__(
         self, config: MultiTaskConfig, vocab_size: int, embeddings: np.ndarray | None, mode: Mode | None
     ) -> None:

@@ -44,6 +44,9 @@ class UtteranceTagger(MHCHModel):
     """Utterance encoder (+ role indicator) and, with ``crf``, a CRF head; subclasses add what
     runs over the utterance vectors and set ``is_causal``."""
 
+    def input_features(self) -> frozenset[str]:
+        return frozenset()  # token ids and roles only
+
     def __init__(
         self,
         config: UtteranceConfig,
