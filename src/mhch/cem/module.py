@@ -244,34 +244,8 @@ class CEM(MHCHModel):
     def stream_step(self, state: CEMStreamState, utterance: Batch) -> tuple[ModelOutput, CEMStreamState]:
         """One new utterance (B = 1, T = 1); outputs equal the offline forward at its position."""
         output, backbone_state = self._streaming_backbone().stream_step(state.backbone, utterance)
-        extras = dict(output.extras)
-        extras["raw_handoff_probs"] = output.handoff_probs
-        probs = output.handoff_probs
-        running = state.user_state
-        if running is not None:
-            if output.sentiment_probs is None:
-                raise MissingUserNetworkError(
-                    f"CEM variant {self.settings.variant!r} needs the backbone's local sentiment, "
-                    f"but {type(self.backbone).__name__}.stream_step returned none"
-                )
-            running, value, has_state = running.step(
-                output.sentiment_probs[0, 0], bool(utterance.is_customer[0, 0])
-            )
-            values = value[None, None, :]
-            factors = deneutralise(values, self.settings.pairing)
-            has = torch.tensor([[has_state]])
-            probs = adjust(probs, factors, has, torch.zeros_like(has), self.settings.adjust_norm)
-            probs = self._for_decisions(probs, extras)
-            extras["user_state"] = values
-            extras["user_state_factors"] = factors
-        adjusted = ModelOutput(
-            handoff_probs=probs,
-            sentiment_probs=output.sentiment_probs,
-            satisfaction_probs=output.satisfaction_probs,
-            pooling_weights=output.pooling_weights,
-            extras=extras,
-        )
-        return adjusted, CEMStreamState(backbone=backbone_state, user_state=running)
+        adjusted, running = self._adjust_streamed(output, [state.user_state], utterance, "stream_step")
+        return adjusted, CEMStreamState(backbone=backbone_state, user_state=running[0])
 
     @torch.inference_mode()
     def stream_step_many(
@@ -284,15 +258,33 @@ class CEM(MHCHModel):
         if not is_batch_streaming(backbone):
             raise NotImplementedError(f"the backbone {type(backbone).__name__} has no stream_step_many")
         output, backbone_states = backbone.stream_step_many([s.backbone for s in states], utterances)
+        running = [s.user_state for s in states]
+        adjusted, running = self._adjust_streamed(output, running, utterances, "stream_step_many")
+        new_states = [
+            CEMStreamState(backbone=backbone_state, user_state=user_state)
+            for backbone_state, user_state in zip(backbone_states, running, strict=True)
+        ]
+        return adjusted, new_states
+
+    def _adjust_streamed(
+        self,
+        output: ModelOutput,
+        running: list[RunningUserState | None],
+        utterances: Batch,
+        step_name: str,
+    ) -> tuple[ModelOutput, list[RunningUserState | None]]:
+        """The backbone's streamed output for B conversations ([B, 1, ...]) -> CEM's: each
+        conversation's running user state advanced by its new utterance, then the adjustment.
+        Returns the output and the B new running states (the given ones are not changed)."""
         extras = dict(output.extras)
         extras["raw_handoff_probs"] = output.handoff_probs
         probs = output.handoff_probs
-        running = [s.user_state for s in states]
+        running = list(running)
         if self.settings.uses_user_state:
             if output.sentiment_probs is None:
                 raise MissingUserNetworkError(
                     f"CEM variant {self.settings.variant!r} needs the backbone's local sentiment, "
-                    f"but {type(self.backbone).__name__}.stream_step_many returned none"
+                    f"but {type(self.backbone).__name__}.{step_name} returned none"
                 )
             rows, has_rows = [], []
             for b, state in enumerate(running):
@@ -316,11 +308,7 @@ class CEM(MHCHModel):
             pooling_weights=output.pooling_weights,
             extras=extras,
         )
-        new_states = [
-            CEMStreamState(backbone=backbone_state, user_state=user_state)
-            for backbone_state, user_state in zip(backbone_states, running, strict=True)
-        ]
-        return adjusted, new_states
+        return adjusted, running
 
     def _streaming_backbone(self) -> StreamingModel:
         # Every causal backbone streams; this only narrows the type (and names the culprit otherwise).
