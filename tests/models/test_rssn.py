@@ -258,9 +258,9 @@ def test_streaming_refuses_faithful_mode_and_overflow() -> None:
     step = collate([Dialogue("x", [utterance(random.Random(0), Role.CUSTOMER, 3)])], model.truncation)
     for _ in range(3):
         _, state = model.stream_step(state, step)
-    with pytest.raises(ValueError, match="3 slots"):
+    with pytest.raises(ValueError, match="reached RSSN's 3 utterance slots"):
         model.stream_step(state, step)
-    with pytest.raises(ValueError, match="one new utterance"):
+    with pytest.raises(ValueError, match=r"takes one utterance \(B=1, T=1\)"):
         model.stream_step(model.init_stream(), collate([dialogue(1, 2)], model.truncation))
 
 

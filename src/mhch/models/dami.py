@@ -48,6 +48,7 @@ from mhch.models.flat import FlatTokens, segment_sum
 from mhch.models.layers import (
     check_id_range,
     check_stream_many,
+    check_stream_one,
     init_embedding,
     init_lstm_per_matrix_glorot,
     require_causal,
@@ -415,17 +416,8 @@ class DAMI(MHCHModel):
         products with the cached z_j, one dialogue-LSTM cell step (:mod:`mhch.models.stream_ops`).
         """
         require_causal(self, CAUSAL_LEAK)
-        if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
-            raise ValueError(
-                f"stream_step takes one utterance (B=1, T=1), got B={utterance.batch_size}, "
-                f"T={utterance.max_dialogue_length}"
-            )
         t, slots = state.position, self.config.slots
-        if t >= slots:
-            raise ValueError(
-                f"conversation {utterance.dialogue_ids[0]!r} reached DAMI's {slots} utterance slots; "
-                f"the model cannot score utterance {t + 1} (start a new stream)"
-            )
+        check_stream_one(t, utterance, slots, "DAMI")
         self._check_batch(utterance)
         z = self._stream_utterance_vector(utterance)  # [1, Z]
         similarity = z.new_zeros(1, slots)

@@ -50,6 +50,7 @@ from mhch.models.flat import FlatTokens, segment_max, segment_sum
 from mhch.models.layers import (
     check_id_range,
     check_stream_many,
+    check_stream_one,
     init_embedding,
     init_lstm_joint_glorot_frozen_forget,
     require_causal,
@@ -550,17 +551,8 @@ class RSSN(MHCHModel):
         Only the new utterance's row is computed (:meth:`_stream_utterance_vector`, one MHCH-LSTM
         cell step)."""
         require_causal(self, CAUSAL_LEAK)
-        if utterance.batch_size != 1 or utterance.max_dialogue_length != 1:
-            raise ValueError(
-                "stream_step takes one new utterance (B=1, T=1), got a batch of "
-                f"{utterance.batch_size} dialogues × {utterance.max_dialogue_length} utterances"
-            )
         t = state.position
-        if t >= self.config.slots:
-            raise ValueError(
-                f"conversation already has {t} utterances, the model's {self.config.slots} slots; "
-                "RSSN cannot score utterance beyond its slot count"
-            )
+        check_stream_one(t, utterance, self.config.slots, "RSSN")
         self._check_batch(utterance)
         is_customer = bool(utterance.is_customer[0, 0])
 
