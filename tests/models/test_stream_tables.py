@@ -48,7 +48,17 @@ def _dialogue(seed: int, tokens: list[list[int]]) -> Dialogue:
 
 
 DIALOGUE = _dialogue(
-    0, [[2, 3, 4], [5, 5, 6, 7, 8, 9, 10, 11], [12], [13, 14, 15, 16, 17], [], [18, 19, 2, 3, 4, 5, 6]]
+    0,
+    [
+        [2, 3, 4],
+        [5, 5, 6, 7, 8, 9, 10, 11],
+        [12],
+        [13, 14, 15, 16, 17],
+        [],
+        [18, 19, 2, 3, 4, 5, 6],
+        list(range(2, 14)),  # exactly token_slots: no padding term in RSSN's word attention
+        list(range(3, 19)),  # longer: cut to token_slots
+    ],
 )
 
 

@@ -163,17 +163,16 @@ class WordAttention(nn.Module):
 
     def forward_row(self, outputs: torch.Tensor, token_slots: int) -> torch.Tensor:
         """:meth:`forward` for one utterance's encoder outputs [n, D], n >= 1, all real (the
-        stream step): [1, D], equal up to rounding, without the batch's masks."""
+        stream step): [1, D], equal up to rounding, in a few operators. The token_slots - n
+        padding logits c enter the softmax as one logit c + log(token_slots - n) (exp of it is
+        their summed mass; -inf when there is no padding)."""
         logits = self.logits(outputs)  # [n]
-        top = logits.max()
-        pad_mass = None
         if not self.masked:
-            pad_logit = torch.tanh(self.bias) @ self.context
-            top = torch.maximum(top, pad_logit)
-            pad_mass = (token_slots - outputs.shape[0]) * torch.exp(pad_logit - top)
-        expo = torch.exp(logits - top)
-        denominator = expo.sum() if pad_mass is None else expo.sum() + pad_mass
-        return ((expo / denominator) @ outputs)[None]
+            padding = token_slots - outputs.shape[0]
+            pad_logit = torch.tanh(self.bias) @ self.context + (math.log(padding) if padding else -math.inf)
+            logits = torch.cat([logits, pad_logit[None]])
+        weights = torch.softmax(logits, dim=0)[: outputs.shape[0]]
+        return (weights @ outputs)[None]
 
     def forward_flat(self, outputs: torch.Tensor, flat: FlatTokens, token_slots: int) -> torch.Tensor:
         """:meth:`forward` on flat encoder outputs [n, D] -> [N, D]; the sums are the same
