@@ -31,3 +31,10 @@ def test_a_model_without_pretraining_costs_none(tiny_jsonl: Path) -> None:
     config = RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1)
     cost, _ = calibrate(config)
     assert (cost.pretraining_seconds, cost.pretraining_steps) == (0.0, 0)
+
+
+def test_like_for_like_baselines_cost_as_their_backbone() -> None:
+    from mhch.experiments.estimate import family
+
+    assert family("rssn-cem-backbone") == "rssn" and family("dami-cem-backbone") == "dami"
+    assert family("cem-rssn-full") == "rssn" and family("han") == "han"

@@ -90,14 +90,21 @@ class GridEstimate:
 
 
 def family(model: str) -> str:
-    """The backbone a model's cost is dominated by (CEM adds no parameters)."""
-    from mhch.catalog import get_spec
+    """The backbone a model's cost is dominated by (CEM adds no parameters, and a CEM model's
+    like-for-like baseline is its backbone)."""
+    from mhch.catalog import get_spec, model_names
 
     try:
         spec = get_spec(model)
     except KeyError:  # an unknown model has no timing figure of its own
         return model
-    return spec.backbone if spec.backbone is not None and spec.is_cem else model
+    if spec.backbone is not None and spec.is_cem:
+        return spec.backbone
+    for name in model_names():
+        other = get_spec(name)
+        if other.like_for_like == model and other.backbone is not None:
+            return other.backbone
+    return model
 
 
 def _cost_key(config: RunConfig) -> str:
