@@ -47,9 +47,6 @@ import torch
 
 from mhch.data.batching import Truncation, collate
 from mhch.data.schema import (
-    FEATURE_POS,
-    FEATURE_SENTIMENT_SCORE,
-    FEATURE_TERM_FREQUENCY,
     Dialogue,
     Role,
     Utterance,
@@ -79,7 +76,7 @@ from mhch.serving.errors import (
 from mhch.serving.inputs import UtteranceChecker
 from mhch.serving.stepper import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Stepper
 from mhch.serving.stepper import Job as _Job
-from mhch.serving.warmup import warm_stream_kernels
+from mhch.serving.warmup import UNKNOWN_TOKEN, neutral_features, warm_stream_kernels
 
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
@@ -251,9 +248,8 @@ class HandoffPredictor:
         if self.vocab is not None:
             utterances = [self.make_utterance(Role.CUSTOMER, text=t) for t in ("你好，在吗", "hello")]
         else:
-            neutral = {FEATURE_TERM_FREQUENCY: [0.0], FEATURE_POS: [0], FEATURE_SENTIMENT_SCORE: 0.5}
-            features = {name: neutral[name] for name in self._inputs.required}
-            utterances = [self.make_utterance(Role.CUSTOMER, token_ids=[1], features=features)]
+            features = neutral_features(self._inputs.required, 1)
+            utterances = [self.make_utterance(Role.CUSTOMER, token_ids=[UNKNOWN_TOKEN], features=features)]
         self._warm = True
         with self._lock, torch.no_grad():
             state = self._stream.init_stream()
