@@ -88,3 +88,50 @@ def test_models_declare_the_features_they_read() -> None:
             build_model(name, {}, dataclasses.replace(info, has_satisfaction=True))[0].input_features()
             == set()
         )
+
+
+class _ReadsTermFrequencyOnly(TinyCausalModel):
+    def input_features(self) -> frozenset[str]:
+        return frozenset({"tf"})
+
+
+def test_live_text_computes_only_what_the_model_reads(
+    tiny_run: TinyRun, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A raw-text model that reads no sentiment score or POS tags never pays for SnowNLP or
+    jieba's tagger on a live utterance, and its outputs equal the offline path's."""
+    import mhch.text.prepare as prepare
+    from mhch.serving.batch import predict_dialogues
+
+    model = _ReadsTermFrequencyOnly(len(tiny_run.run.vocab))
+    model.load_state_dict(tiny_run.run.model.state_dict())
+    model.eval()
+    run = make_loaded_run(model, tiny_run.run.vocab, tiny_run.run.data_info, tmp_path)
+    offline = predict_dialogues(model, tiny_run.split.test, run.truncation, 0.5)  # every feature computed
+
+    def unused(*args: object, **kwargs: object) -> None:
+        raise AssertionError("computed a feature the model does not read")
+
+    monkeypatch.setattr(prepare, "snownlp_probability", unused)
+    monkeypatch.setattr(prepare, "vader_probability", unused)
+    monkeypatch.setattr(prepare, "tokenize_with_pos", unused)
+    predictor = HandoffPredictor(run)
+    predictor.warm_up()
+    for dialogue, expected in zip(tiny_run.raw_split.test, offline, strict=True):
+        for u, want in zip(dialogue.utterances, expected, strict=True):
+            got = predictor.add_utterance(dialogue.id, u.role, text=u.text)
+            assert got.probability == pytest.approx(want.probability, abs=1e-6)
+
+
+def test_a_model_reading_every_feature_still_gets_them_live(tiny_run: TinyRun) -> None:
+    from mhch.data.schema import Role, Utterance
+    from mhch.text.prepare import prepare_utterance
+
+    vocab = tiny_run.run.vocab
+    checker = UtteranceChecker(vocab, tiny_run.run.data_info)  # model_features None: all
+    text = "质量太差了，我要退货"
+    live = checker.make_utterance("customer", text=text)
+    full = prepare_utterance(Utterance(role=Role.CUSTOMER, text=text), vocab)
+    assert live.token_ids == full.token_ids and live.features == full.features
+    assert set(live.features) == {"tf", "pos", "sentiment_score"}
+    assert live.sentiment is None and full.sentiment is not None  # the label is training data only

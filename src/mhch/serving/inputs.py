@@ -77,7 +77,11 @@ class UtteranceChecker:
             # Imported here: raw-text support (jieba, SnowNLP) is only loaded for raw-text runs.
             from mhch.text.prepare import prepare_utterance
 
-            return prepare_utterance(Utterance(role=role, text=text), self.vocab)
+            # only the features the model reads, and no sentiment label (nothing live reads it):
+            # a model without sentiment_score skips SnowNLP / VADER, one without pos jieba's tagger
+            return prepare_utterance(
+                Utterance(role=role, text=text), self.vocab, features=self.required, sentiment_labels=False
+            )
         if token_ids is None:
             raise InvalidUtteranceError(
                 "this model was trained on token ids and has no vocabulary for text: send 'token_ids'"

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -151,6 +151,9 @@ class _Path:
     corpus: CorpusLanguage
     features: tuple[FeatureName, ...]
     thresholds: SentimentThresholds
+    # False for live prediction: no one reads a live utterance's sentiment label, and scoring it
+    # (SnowNLP, VADER) would cost more than the model step for a model without sentiment_score
+    label_sentiment: bool = True
 
 
 def _path(options: TextOptions, corpus: CorpusLanguage) -> _Path:
@@ -198,7 +201,7 @@ def _fill(utterance: Utterance, tokenised: _Tokenised, vocab: Vocabulary, path: 
     text = utterance.text or ""
     features = dict(utterance.features)
     probability: float | None = None
-    if "sentiment_score" in path.features or utterance.sentiment is None:
+    if "sentiment_score" in path.features or (utterance.sentiment is None and path.label_sentiment):
         probability = _score(text, path)
     if "tf" in path.features:
         if vocab.term_frequency is None:
@@ -209,7 +212,7 @@ def _fill(utterance: Utterance, tokenised: _Tokenised, vocab: Vocabulary, path: 
     if "sentiment_score" in path.features:
         features[FEATURE_SENTIMENT_SCORE] = probability
     sentiment = utterance.sentiment
-    if sentiment is None and probability is not None:
+    if sentiment is None and probability is not None and path.label_sentiment:
         sentiment = sentiment_from_probability(probability, path.thresholds)
     return dataclasses.replace(
         utterance, token_ids=vocab.encode(tokenised.tokens), sentiment=sentiment, features=features
@@ -302,9 +305,20 @@ def prepare_utterance(
     utterance: Utterance,
     vocab: Vocabulary,
     text_options: TextOptions | dict[str, Any] | None = None,
+    *,
+    features: Collection[str] | None = None,
+    sentiment_labels: bool = True,
 ) -> Utterance:
-    """One live utterance; the same result :func:`apply_text` gives it inside a dialogue."""
+    """One live utterance; the same result :func:`apply_text` gives it inside a dialogue.
+
+    For a live model the service narrows the work to what the model reads: ``features`` keeps
+    only those of the saved features (None: all), and ``sentiment_labels=False`` leaves the
+    label unset instead of scoring the text for it. The features computed are still exactly
+    the batch path's, so the model's input is unchanged."""
     path = _saved_path(vocab, text_options)
+    if features is not None or not sentiment_labels:
+        kept = tuple(f for f in path.features if features is None or f in features)
+        path = dataclasses.replace(path, features=kept, label_sentiment=sentiment_labels)
     if not _needs_text(utterance, "live", 0):
         return utterance
     return _fill(utterance, _tokenise(utterance.text or "", path), vocab, path)
