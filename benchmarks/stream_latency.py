@@ -8,7 +8,9 @@
 ``--past-slots K`` (with ``--model``) times the live step past the model's slot count N instead:
 each conversation is N + K utterances (the test dialogues' utterances one after another), the
 first N streamed untimed, the next K each scored on the window of its last N utterances as
-``HandoffPredictor`` does (docs/design/general.md D1), and checked against the offline
+``HandoffPredictor`` does (docs/design/general.md D1): from the kept utterance encodings plus the
+new utterance's where the model has them (``MHCHModel.encode_utterances``; the first step past N
+encodes its whole window), else by re-encoding the window; checked against the offline
 ``predict_dialogues`` of the whole conversation.
 
 ``--model`` times the model step alone on a freshly built model of the documented sizes (weights
@@ -175,6 +177,11 @@ def window_step_report(args: argparse.Namespace) -> dict:
     from mhch.serving.batch import predict_dialogues, window_output
     from mhch.serving.decisions import decisions_at_last
 
+    try:  # the predictor's window step: each utterance encoded once (MHCHModel.encode_utterances)
+        from mhch.serving.batch import encode_each
+    except ImportError:
+        encode_each = None
+
     model, test_dialogues = _fresh_model(args)
     truncation = model.truncation
     n = truncation.max_utterances
@@ -184,21 +191,30 @@ def window_step_report(args: argparse.Namespace) -> dict:
     length = n + args.past_slots
     steps: list[float] = []
     step_cpu: list[float] = []
+    later: list[float] = []  # every step but a conversation's first past N (which encodes its window)
     max_diff = 0.0
     with torch.no_grad():
         for c in range(args.warm_up + args.conversations):
             start_at = (c * length) % max(1, len(pool) - length)
             conversation = pool[start_at : start_at + length]
             offline = predict_dialogues(model, [Dialogue("o", conversation)], truncation, 0.5)[0]
+            kept = None  # the window's utterance encodings, as the predictor keeps them
             for t in range(n, length):
                 window = conversation[t - n + 1 : t + 1]
                 begin, cpu = time.perf_counter(), time.thread_time()
-                output = window_output(model, [window], truncation)
+                if encode_each is None:  # a checkout from before the encodings: re-encode all
+                    output = window_output(model, [window], truncation)
+                else:
+                    fresh = encode_each(model, window if kept is None else window[-1:], truncation)
+                    kept = None if fresh is None else fresh if kept is None else torch.cat([kept[1:], fresh])
+                    output = window_output(model, [window], truncation, None if kept is None else [kept])
                 decision = decisions_at_last(output, 1, n - 1, [window[-1].role], 0.5, [t])[0]
                 end, cpu_end = time.perf_counter(), time.thread_time()
                 if c >= args.warm_up:
                     steps.append(end - begin)
                     step_cpu.append(cpu_end - cpu)
+                    if t > n:
+                        later.append(end - begin)
                 max_diff = max(max_diff, abs(decision.probability - offline[t].probability))
     return {
         "model": args.model,
@@ -212,6 +228,7 @@ def window_step_report(args: argparse.Namespace) -> dict:
         "max_abs_diff_live_vs_offline": max_diff,
         "window_step_ms": _percentiles(steps),
         "window_step_cpu_ms": _percentiles(step_cpu),
+        "window_step_after_the_first_ms": _percentiles(later),
     }
 
 

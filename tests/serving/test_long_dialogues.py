@@ -108,6 +108,14 @@ def test_streaming_equals_offline_on_a_200_utterance_dialogue(
     predictor = HandoffPredictor(run)
     assert predictor.window == n and predictor.max_utterances >= LENGTH
     required = predictor.describe()["required_features"]
+    encoded_rows: list[int] = []  # utterances encoded per windowed step
+    encode = model.encode_utterances
+
+    def counting(batch: Any) -> Any:
+        encoded_rows.append(int(batch.mask.sum()))
+        return encode(batch)
+
+    model.encode_utterances = counting  # type: ignore[method-assign]
     for u, want in zip(dialogue.utterances, offline, strict=True):
         got = predictor.add_utterance("c", u.role, token_ids=u.token_ids,
                                       features={k: u.features[k] for k in required})  # fmt: skip
@@ -118,7 +126,10 @@ def test_streaming_equals_offline_on_a_200_utterance_dialogue(
             assert got.user_state == pytest.approx(want.user_state, abs=1e-5)
     assert len(predictor.get("c").decisions) == LENGTH
     held = predictor._conversations._conversations["c"]
-    assert len(held.recent) == n and held.state is None  # past N: only the window is kept
+    assert len(held.recent) == n  # past N: only the window is kept, with its encodings
+    assert held.state.rows.shape[0] == n
+    # the first step past N encodes its window, every later one only its new utterance
+    assert encoded_rows == [n] + [1] * (LENGTH - n - 1)
 
 
 def test_a_faithful_model_keeps_the_cut_and_says_so(tmp_path: Path) -> None:

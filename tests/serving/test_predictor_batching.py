@@ -233,10 +233,11 @@ def test_a_failing_window_fails_only_its_row(tmp_path: Path, monkeypatch: pytest
         predictor.submit(long.id, u).result(timeout=60)
     expected = offline(predictor, [short_a, short_b])
 
-    def broken(batch: Any) -> Any:
+    def broken(*args: Any) -> Any:
         raise RuntimeError("simulated window failure")
 
     monkeypatch.setattr(predictor.model, "forward", broken)
+    monkeypatch.setattr(predictor.model, "forward_encoded", broken)  # the window's dialogue part
     jobs = [
         predictor.submit(long.id, long.utterances[SLOTS]),
         predictor.submit(short_a.id, short_a.utterances[0]),

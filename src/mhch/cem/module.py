@@ -138,7 +138,16 @@ class CEM(MHCHModel):
 
     # ----- forward ------------------------------------------------------------------------
     def forward(self, batch: Batch) -> ModelOutput:
-        output = self.backbone(batch)
+        return self._adjusted(self.backbone(batch), batch)
+
+    def encode_utterances(self, batch: Batch) -> torch.Tensor | None:
+        return self.backbone.encode_utterances(batch)  # CEM reads no utterance of its own
+
+    def forward_encoded(self, encoded: torch.Tensor, batch: Batch) -> ModelOutput:
+        return self._adjusted(self.backbone.forward_encoded(encoded, batch), batch)
+
+    def _adjusted(self, output: ModelOutput, batch: Batch) -> ModelOutput:
+        """The backbone's output with CEM's user-state adjustment (when the variant has one)."""
         extras = dict(output.extras)
         extras["raw_handoff_probs"] = output.handoff_probs
         probs = output.handoff_probs

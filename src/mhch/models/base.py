@@ -101,6 +101,16 @@ def masked_softmax(scores: torch.Tensor, keep: torch.Tensor, dim: int = -1) -> t
     return torch.softmax(scores.masked_fill(~keep, MASK_FILL), dim=dim)
 
 
+def check_encoded(encoded: torch.Tensor, batch: Batch, width: int, model: str) -> None:
+    """``forward_encoded``'s input: one row of ``width`` per real utterance of ``batch``."""
+    rows = int(batch.mask.sum())
+    if encoded.dim() != 2 or encoded.shape != (rows, width):
+        raise ValueError(
+            f"{model}.forward_encoded: encoded must be [{rows}, {width}] (one row per real "
+            f"utterance of the batch), got {list(encoded.shape)}"
+        )
+
+
 class MHCHModel(torch.nn.Module):
     """Base class: ``forward(batch) -> ModelOutput`` and ``loss(output, batch) -> LossTerms``.
 
@@ -162,6 +172,20 @@ class MHCHModel(torch.nn.Module):
 
     def forward(self, batch: Batch) -> ModelOutput:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def encode_utterances(self, batch: Batch) -> torch.Tensor | None:
+        """Each real utterance's own encoding, flat [R, d] in ``batch.mask`` order, for a model
+        whose forward is an utterance encoder (reading one utterance only) followed by a
+        dialogue part that reads only those encodings: then
+        ``forward(batch) == forward_encoded(encode_utterances(batch), batch)``, and a sliding
+        window past the slot count re-encodes no utterance (docs/design/general.md D1). None
+        (the default): the model has no such split."""
+        return None
+
+    def forward_encoded(self, encoded: torch.Tensor, batch: Batch) -> ModelOutput:
+        """:meth:`forward` from :meth:`encode_utterances`' rows (of this batch's utterances, or
+        of the same utterances encoded in another batch)."""
+        raise NotImplementedError(f"{type(self).__name__} has no utterance encodings")
 
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
         h = handoff_nll(output.handoff_probs, batch, self.handoff_class_weight)

@@ -42,7 +42,7 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from mhch.data.batching import Batch, Truncation
 from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY
-from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput, masked_softmax
+from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput, check_encoded, masked_softmax
 from mhch.models.encoders import PackedBiLSTM, dropout_real
 from mhch.models.flat import FlatTokens, segment_sum
 from mhch.models.layers import (
@@ -200,12 +200,18 @@ class DAMI(MHCHModel):
 
     def forward(self, batch: Batch) -> ModelOutput:
         self._check_batch(batch)
-        tmax = batch.max_dialogue_length
-        probs, attention = self._dialogue_forward(self._utterance_grid(batch), batch.dialogue_lengths)
-        return ModelOutput(
-            handoff_probs=probs[:, :tmax],
-            extras={"context_attention": attention[:, :tmax]},
-        )
+        return self._output_of_grid(self._utterance_grid(batch), batch)
+
+    def encode_utterances(self, batch: Batch) -> torch.Tensor:
+        self._check_batch(batch)
+        if not self.training and batch.mask.shape == (1, 1):  # one live utterance: the stream kernels
+            return self._stream_utterance_vector(batch)
+        return self._encode_batch(batch)
+
+    def forward_encoded(self, encoded: torch.Tensor, batch: Batch) -> ModelOutput:
+        self._check_batch(batch)
+        check_encoded(encoded, batch, self.utterance_dim, "DAMI")
+        return self._output_of_grid(self._slot_grid(encoded, batch), batch)
 
     def utterance_vectors(self, batch: Batch) -> torch.Tensor:
         """z_t for every real utterance of the batch, flat [N, 4H + 1], after dropout (streaming
@@ -213,15 +219,28 @@ class DAMI(MHCHModel):
         self._check_batch(batch)
         return self._encode(self._flat_inputs(batch))
 
+    def _output_of_grid(self, z: torch.Tensor, batch: Batch) -> ModelOutput:
+        tmax = batch.max_dialogue_length
+        probs, attention = self._dialogue_forward(z, batch.dialogue_lengths)
+        return ModelOutput(
+            handoff_probs=probs[:, :tmax],
+            extras={"context_attention": attention[:, :tmax]},
+        )
+
     def _utterance_grid(self, batch: Batch) -> torch.Tensor:
         """z on the fixed slot grid [B, slots, 4H + 1]; slots past a dialogue's end are zero."""
-        bsz, tmax = batch.mask.shape
+        return self._slot_grid(self._encode_batch(batch), batch)
+
+    def _slot_grid(self, flat: torch.Tensor, batch: Batch) -> torch.Tensor:
+        z = flat.new_zeros(batch.batch_size, self.config.slots, flat.shape[-1])
+        z[:, : batch.max_dialogue_length][batch.mask] = flat
+        return z
+
+    def _encode_batch(self, batch: Batch) -> torch.Tensor:
+        """z of every real utterance, flat [R, 4H + 1], in the layout the encoder trains with."""
         inputs = self._flat_inputs(batch)
         flat_layout = self.utterance_encoder.uses_flat_layout(batch.token_ids.device)
-        flat = self._encode_flat(inputs) if flat_layout else self._encode(inputs)
-        z = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
-        z[:, :tmax][batch.mask] = flat
-        return z
+        return self._encode_flat(inputs) if flat_layout else self._encode(inputs)
 
     def input_features(self) -> frozenset[str]:
         cfg = self.config

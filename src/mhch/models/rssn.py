@@ -40,6 +40,7 @@ from mhch.models.base import (
     LossTerms,
     MHCHModel,
     ModelOutput,
+    check_encoded,
     customer_sentiment_nll,
     handoff_nll,
     masked_softmax,
@@ -387,6 +388,22 @@ class RSSN(MHCHModel):
 
     def forward(self, batch: Batch) -> ModelOutput:
         self._check_batch(batch)
+        return self._output_of_grid(self._utterance_grid(batch), batch)
+
+    def encode_utterances(self, batch: Batch) -> torch.Tensor:
+        """[a; s] of every real utterance, flat [R, 4H]: the token encoder's part (CEM's
+        utterance head, when configured, is applied on the slot grid as offline)."""
+        self._check_batch(batch)
+        if not self.training and batch.mask.shape == (1, 1):  # one live utterance: the stream kernels
+            return self._stream_token_vector(batch)
+        return self._encode_batch(batch)
+
+    def forward_encoded(self, encoded: torch.Tensor, batch: Batch) -> ModelOutput:
+        self._check_batch(batch)
+        check_encoded(encoded, batch, 4 * self.config.rnn_dim, "RSSN")
+        return self._output_of_grid(self._slot_grid(encoded, batch), batch)
+
+    def _output_of_grid(self, utterances: torch.Tensor, batch: Batch) -> ModelOutput:
         slots = self.config.slots
         bsz, length = batch.mask.shape
         valid = batch.mask.new_zeros(bsz, slots)
@@ -394,9 +411,7 @@ class RSSN(MHCHModel):
         customer = batch.mask.new_zeros(bsz, slots)
         customer[:, :length] = batch.is_customer & batch.mask
 
-        handoff, sentiment, satisfaction, pooling = self._dialogue(
-            self._utterance_grid(batch), valid, customer
-        )
+        handoff, sentiment, satisfaction, pooling = self._dialogue(utterances, valid, customer)
         return ModelOutput(
             handoff_probs=handoff[:, :length],
             sentiment_probs=sentiment[:, :length],
@@ -461,15 +476,20 @@ class RSSN(MHCHModel):
 
     def _utterance_grid(self, batch: Batch) -> torch.Tensor:
         """Utterance vectors on the fixed slot grid [B, S, d_u]; padded slots hold [a; s] = 0."""
-        bsz, length = batch.mask.shape
+        return self._slot_grid(self._encode_batch(batch), batch)
+
+    def _encode_batch(self, batch: Batch) -> torch.Tensor:
+        """[a; s] of every real utterance, flat [R, 4H], in the layout the encoder trains with."""
         encode = (
             self._encode_tokens_flat
             if self.token_encoder.uses_flat_layout(batch.token_ids.device)
             else self._encode_tokens
         )
-        flat = encode(batch.token_ids, batch.token_lengths)
-        grid = flat.new_zeros(bsz, self.config.slots, flat.shape[-1])
-        grid[:, :length][batch.mask] = flat
+        return encode(batch.token_ids, batch.token_lengths)
+
+    def _slot_grid(self, flat: torch.Tensor, batch: Batch) -> torch.Tensor:
+        grid = flat.new_zeros(batch.batch_size, self.config.slots, flat.shape[-1])
+        grid[:, : batch.max_dialogue_length][batch.mask] = flat
         return self._finish_utterances(grid)
 
     def _dialogue(
@@ -697,8 +717,12 @@ class RSSN(MHCHModel):
         return output, new_states
 
     def _stream_utterance_vector(self, utterance: Batch) -> torch.Tensor:
-        """u [1, d_u] of a one-utterance batch as the offline path computes it, on the unpadded
-        token row (a zero-length utterance has zero encoder outputs and state, so [a; s] = 0)."""
+        """u [1, d_u] of a one-utterance batch as the offline path computes it."""
+        return self._finish_utterances(self._stream_token_vector(utterance))
+
+    def _stream_token_vector(self, utterance: Batch) -> torch.Tensor:
+        """[a; s] [1, 4H] of a one-utterance batch, on the unpadded token row (a zero-length
+        utterance has zero encoder outputs and state, so [a; s] = 0)."""
         n = int(utterance.token_lengths[0])
         if n == 0:
             vectors = self.pool_weight.new_zeros(1, 4 * self.config.rnn_dim)
@@ -713,7 +737,7 @@ class RSSN(MHCHModel):
                 outputs, final = bilstm_row(self.token_encoder, embedded)
             attended = self.word_attention.forward_row(outputs, self.config.token_slots)
             vectors = torch.cat([attended, final[None]], dim=-1)
-        return self._finish_utterances(vectors)
+        return vectors
 
     def _gate_sources(self) -> list[torch.Tensor]:
         fw, bw = self.token_encoder.forward_rnn, self.token_encoder.backward_rnn

@@ -49,12 +49,41 @@ def unscored_reason(model: MHCHModel, truncation: Truncation) -> str | None:
     )
 
 
+# Utterances per encode_utterances call in encode_each: bounds the memory of a very long dialogue.
+ENCODE_BATCH = 256
+
+
 def window_output(
-    model: MHCHModel, windows: Sequence[Sequence[Utterance]], truncation: Truncation
+    model: MHCHModel,
+    windows: Sequence[Sequence[Utterance]],
+    truncation: Truncation,
+    encoded: Sequence[torch.Tensor] | None = None,
 ) -> ModelOutput:
     """The model run on each window as a fresh dialogue, in one batch (docs/design/general.md
-    D1); the offline and the live path both score utterances past N here."""
-    return model(collate([Dialogue(f"window-{i}", list(w)) for i, w in enumerate(windows)], truncation))
+    D1); the offline and the live path both score utterances past N here. ``encoded[i]``, when
+    given, holds window i's utterance encodings ([len(window), d], :func:`encode_each`): then
+    only the model's dialogue part runs (``MHCHModel.forward_encoded``)."""
+    batch = collate([Dialogue(f"window-{i}", list(w)) for i, w in enumerate(windows)], truncation)
+    if encoded is None:
+        return model(batch)
+    return model.forward_encoded(torch.cat(list(encoded)), batch)
+
+
+def encode_each(
+    model: MHCHModel, utterances: Sequence[Utterance], truncation: Truncation
+) -> torch.Tensor | None:
+    """Each utterance's own encoding ([len(utterances), d], ``MHCHModel.encode_utterances``),
+    or None for a model without one. The encodings do not depend on the dialogue around an
+    utterance, so a window past the slot count reuses its utterances' encodings."""
+    parts = []
+    for start in range(0, len(utterances), ENCODE_BATCH):
+        chunk = utterances[start : start + ENCODE_BATCH]
+        batch = collate([Dialogue(f"utterance-{i}", [u]) for i, u in enumerate(chunk)], truncation)
+        vectors = model.encode_utterances(batch)
+        if vectors is None:
+            return None
+        parts.append(vectors)
+    return torch.cat(parts) if parts else None
 
 
 def _windowed_decisions(
@@ -68,13 +97,28 @@ def _windowed_decisions(
     """(dialogue number, decision) for every utterance t > N (1-based) of every dialogue: the
     output at the last position of the window t-N+1..t, ``batch_size`` windows per forward."""
     todo = [(i, t) for i, d in enumerate(dialogues) for t in range(n, len(d.utterances))]
+    # every utterance of a long dialogue encoded once, not once per window it is in
+    encoded = {
+        i: encode_each(model, dialogues[i].utterances, truncation) for i in sorted({i for i, _ in todo})
+    }
     for start in range(0, len(todo), batch_size):
         chunk = todo[start : start + batch_size]
         windows = [dialogues[i].utterances[t - n + 1 : t + 1] for i, t in chunk]
-        output = window_output(model, windows, truncation)
+        rows = _window_rows([(encoded[i], t) for i, t in chunk], n)
+        output = window_output(model, windows, truncation, rows)
         roles = [dialogues[i].utterances[t].role for i, t in chunk]
         decisions = decisions_at_last(output, len(chunk), n - 1, roles, threshold, [t for _, t in chunk])
         yield from ((i, d) for (i, _), d in zip(chunk, decisions, strict=True))
+
+
+def _window_rows(encoded: list[tuple[torch.Tensor | None, int]], n: int) -> list[torch.Tensor] | None:
+    """Rows t-N+1..t of each (dialogue encodings, t); None where a model has no encodings."""
+    rows = []
+    for vectors, t in encoded:
+        if vectors is None:
+            return None
+        rows.append(vectors[t - n + 1 : t + 1])
+    return rows
 
 
 def predict_dialogues(

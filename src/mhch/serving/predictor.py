@@ -52,7 +52,7 @@ from mhch.data.schema import (
     Utterance,
 )
 from mhch.models.base import BatchStreamingModel, MHCHModel, StreamingModel, is_batch_streaming, is_streaming
-from mhch.serving.batch import predict_dialogues, predict_file, window_output, window_size
+from mhch.serving.batch import encode_each, predict_dialogues, predict_file, window_output, window_size
 from mhch.serving.budget import BudgetExceeded, run_within
 from mhch.serving.conversations import (
     ConversationSnapshot,
@@ -110,6 +110,14 @@ class StreamedDecision(UtteranceDecision):
 
     restarted: str | None = None
     restart_detail: str | None = None
+
+
+@dataclass(frozen=True)
+class _WindowEncodings:
+    """The state of a conversation past the slot count: its window's utterance encodings
+    (``MHCHModel.encode_utterances``), so that each later window encodes only its new utterance."""
+
+    rows: torch.Tensor  # [N, d], the last N utterances in order
 
 
 @dataclass(frozen=True)
@@ -186,6 +194,7 @@ class HandoffPredictor:
         self.max_utterances = max_utterances or DEFAULT_MAX_UTTERANCES
         # N of docs/design/general.md D1 (None: the model has no slot count, nothing to window).
         self.window: int | None = window_size(self.model, self.truncation)
+        self._without_encodings = False  # set once the model says it has no utterance encodings
         self._warm = False  # warm_up() done: lazy text resources are loaded
         self._lock = threading.RLock()  # the model lock: model steps and their store updates
         self._conversations = ConversationStore(max_conversations, float(idle_seconds), clock)
@@ -409,12 +418,36 @@ class HandoffPredictor:
         assert self.window is not None
         windows = [r.recent[-self.window :] for r in rows]
         with torch.no_grad():
-            output = window_output(self.model, windows, self.truncation)
+            encoded = self._window_encodings(rows, windows)
+            output = window_output(self.model, windows, self.truncation, encoded)
         roles = [r.job.utterance.role for r in rows]
         decisions = decisions_at_last(
             output, len(rows), self.window - 1, roles, self.threshold, [r.index for r in rows]
         )
-        return [(d, None) for d in decisions]
+        states = [None] * len(rows) if encoded is None else [_WindowEncodings(e) for e in encoded]
+        return list(zip(decisions, states, strict=True))
+
+    def _window_encodings(
+        self, rows: list[_Row], windows: list[tuple[Utterance, ...]]
+    ) -> list[torch.Tensor] | None:
+        """Each window's utterance encodings ([N, d]; None for a model without them): the
+        conversation's kept ones and the new utterance's, or, at a conversation's first step past
+        the slots, the whole window's, all encoded in one call."""
+        if self._without_encodings:
+            return None
+        kept = [r.conversation.state if r.conversation is not None else None for r in rows]
+        todo = [
+            [r.job.utterance] if isinstance(k, _WindowEncodings) else list(w)
+            for r, k, w in zip(rows, kept, windows, strict=True)
+        ]
+        fresh = encode_each(self.model, [u for part in todo for u in part], self.truncation)
+        if fresh is None:
+            self._without_encodings = True  # the model has none: no more encoding attempts
+            return None
+        encoded = []
+        for k, part in zip(kept, fresh.split([len(p) for p in todo]), strict=True):
+            encoded.append(torch.cat([k.rows[1:], part]) if isinstance(k, _WindowEncodings) else part)
+        return encoded
 
     def _stream_steps(self, rows: list[_Row]) -> list[tuple[UtteranceDecision, Any]]:
         """Rows within the slots: one ``stream_step_many`` over all of them where the model has
