@@ -66,10 +66,13 @@ def test_forward_from_encodings_equals_forward(name: str, params: dict[str, Any]
     with torch.no_grad():
         want = model(batch)
         same = model.forward_encoded(model.encode_utterances(batch), batch)
-        # each utterance encoded alone, in another batch: what a sliding window reuses
-        alone = torch.cat([encode_each(model, d.utterances, model.truncation) for d in data])
-        reused = model.forward_encoded(alone, batch)
-    for got in (same, reused):
+        # a dialogue's utterances encoded in another batch, as offline windows reuse them
+        batched = torch.cat([encode_each(model, d.utterances, model.truncation) for d in data])
+        reused = model.forward_encoded(batched, batch)
+        # one utterance at a time (the single-row stream kernels), as the live window step
+        alone = torch.cat([encode_each(model, [u], model.truncation) for d in data for u in d.utterances])
+        live = model.forward_encoded(alone, batch)
+    for got in (same, reused, live):
         torch.testing.assert_close(got.handoff_probs, want.handoff_probs, rtol=0, atol=1e-12)
         for key, value in want.extras.items():
             torch.testing.assert_close(got.extras[key], value, rtol=0, atol=1e-12)

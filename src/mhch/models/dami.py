@@ -204,7 +204,8 @@ class DAMI(MHCHModel):
 
     def encode_utterances(self, batch: Batch) -> torch.Tensor:
         self._check_batch(batch)
-        if not self.training and batch.mask.shape == (1, 1):  # one live utterance: the stream kernels
+        if not (self.training or torch.is_grad_enabled()) and batch.mask.shape == (1, 1):
+            # one live utterance: the single-row stream kernels (their tables are inference tensors)
             return self._stream_utterance_vector(batch)
         return self._encode_batch(batch)
 
