@@ -10,7 +10,8 @@ each conversation is N + K utterances (the test dialogues' utterances one after 
 first N streamed untimed, the next K each scored on the window of its last N utterances as
 ``HandoffPredictor`` does (docs/design/general.md D1): from the kept utterance encodings plus the
 new utterance's where the model has them (``MHCHModel.encode_utterances``; the first step past N
-encodes its whole window), else by re-encoding the window; checked against the offline
+takes them from the stream state, ``stream_encodings``, or else encodes its whole window), else by
+re-encoding the window (a checkout from before the encodings); checked against the offline
 ``predict_dialogues`` of the whole conversation.
 
 ``--model`` times the model step alone on a freshly built model of the documented sizes (weights
@@ -199,6 +200,11 @@ def window_step_report(args: argparse.Namespace) -> dict:
             conversation = pool[start_at : start_at + length]
             offline = predict_dialogues(model, [Dialogue("o", conversation)], truncation, 0.5)[0]
             kept = None  # the window's utterance encodings, as the predictor keeps them
+            if hasattr(model, "stream_encodings"):  # the first N streamed (untimed): their state's
+                state = model.init_stream()
+                for u in conversation[:n]:
+                    _, state = model.stream_step(state, collate([Dialogue("s", [u])], truncation))
+                kept = model.stream_encodings(state)
             for t in range(n, length):
                 window = conversation[t - n + 1 : t + 1]
                 begin, cpu = time.perf_counter(), time.thread_time()

@@ -95,3 +95,31 @@ def test_a_model_without_the_split_says_so() -> None:
     assert encode_each(model, dialogues()[0].utterances, model.truncation) is None
     with pytest.raises(NotImplementedError, match="no utterance encodings"):
         model.forward_encoded(torch.zeros(14, 4), batch)
+
+
+@pytest.mark.parametrize(
+    ("name", "params", "holds"),
+    [
+        ("dami", DAMI, True),
+        ("rssn", {**RSSN, "mode": "causal"}, True),
+        ("cem-dami-c", {"backbone": DAMI}, True),
+        ("cem-rssn-full", {"backbone": {**RSSN, "mode": "causal"}, "us_length": "slots"}, False),
+    ],
+    ids=["dami", "rssn-causal", "cem-dami-c", "cem-rssn-full-utterance-head"],
+)
+def test_a_stream_state_holds_the_encodings_of_what_it_has_seen(
+    name: str, params: dict[str, Any], holds: bool
+) -> None:
+    model = tiny(name, params)
+    utterances = dialogues()[2].utterances
+    state = model.init_stream()
+    with torch.no_grad():
+        for u in utterances:
+            _, state = model.stream_step(state, collate([Dialogue("s", [u])], model.truncation))
+        kept = model.stream_encodings(state)
+        want = encode_each(model, utterances, model.truncation)
+    if not holds:  # CEM's utterance head: the state keeps vectors after it, not the encodings
+        assert kept is None
+        return
+    assert kept is not None and want is not None
+    torch.testing.assert_close(kept, want, rtol=0, atol=1e-12)

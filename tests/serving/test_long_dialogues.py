@@ -128,8 +128,10 @@ def test_streaming_equals_offline_on_a_200_utterance_dialogue(
     held = predictor._conversations._conversations["c"]
     assert len(held.recent) == n  # past N: only the window is kept, with its encodings
     assert held.state.rows.shape[0] == n
-    # the first step past N encodes its window, every later one only its new utterance
-    assert encoded_rows == [n] + [1] * (LENGTH - n - 1)
+    # every step past N encodes only its new utterance; the first takes the other N - 1 from the
+    # stream state where that holds them (not with CEM-RSSN's utterance head), else encodes its window
+    first = n if name.startswith("cem-rssn") else 1
+    assert encoded_rows == [first] + [1] * (LENGTH - n - 1)
 
 
 def test_a_faithful_model_keeps_the_cut_and_says_so(tmp_path: Path) -> None:

@@ -146,6 +146,9 @@ class CEM(MHCHModel):
     def forward_encoded(self, encoded: torch.Tensor, batch: Batch) -> ModelOutput:
         return self._adjusted(self.backbone.forward_encoded(encoded, batch), batch)
 
+    def stream_encodings(self, state: CEMStreamState) -> torch.Tensor | None:
+        return self.backbone.stream_encodings(state.backbone)
+
     def _adjusted(self, output: ModelOutput, batch: Batch) -> ModelOutput:
         """The backbone's output with CEM's user-state adjustment (when the variant has one)."""
         extras = dict(output.extras)

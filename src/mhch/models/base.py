@@ -187,6 +187,12 @@ class MHCHModel(torch.nn.Module):
         of the same utterances encoded in another batch)."""
         raise NotImplementedError(f"{type(self).__name__} has no utterance encodings")
 
+    def stream_encodings(self, state: Any) -> torch.Tensor | None:
+        """The :meth:`encode_utterances` rows [t, d] of the t utterances a stream state has seen,
+        where the state holds them (so a conversation's first window past the slot count encodes
+        only its new utterance); None (the default) where it does not."""
+        return None
+
     def loss(self, output: ModelOutput, batch: Batch) -> LossTerms:
         h = handoff_nll(output.handoff_probs, batch, self.handoff_class_weight)
         return LossTerms(total=h, parts={"handoff": float(h.detach())})

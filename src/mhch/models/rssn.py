@@ -404,6 +404,10 @@ class RSSN(MHCHModel):
         check_encoded(encoded, batch, 4 * self.config.rnn_dim, "RSSN")
         return self._output_of_grid(self._slot_grid(encoded, batch), batch)
 
+    def stream_encodings(self, state: RSSNStreamState) -> torch.Tensor | None:
+        # the state keeps u; without CEM's utterance head (and in eval, no dropout) u is [a; s]
+        return state.utterances if self.fusion is None and not self.training else None
+
     def _output_of_grid(self, utterances: torch.Tensor, batch: Batch) -> ModelOutput:
         slots = self.config.slots
         bsz, length = batch.mask.shape

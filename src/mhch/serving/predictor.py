@@ -431,14 +431,13 @@ class HandoffPredictor:
         self, rows: list[_Row], windows: list[tuple[Utterance, ...]]
     ) -> list[torch.Tensor] | None:
         """Each window's utterance encodings ([N, d]; None for a model without them): the
-        conversation's kept ones and the new utterance's, or, at a conversation's first step past
-        the slots, the whole window's, all encoded in one call."""
+        conversation's kept ones and the new utterance's, or the whole window's where none are
+        kept, all encoded in one call."""
         if self._without_encodings:
             return None
-        kept = [r.conversation.state if r.conversation is not None else None for r in rows]
+        kept = [self._kept_encodings(r) for r in rows]
         todo = [
-            [r.job.utterance] if isinstance(k, _WindowEncodings) else list(w)
-            for r, k, w in zip(rows, kept, windows, strict=True)
+            list(w) if k is None else [r.job.utterance] for r, k, w in zip(rows, kept, windows, strict=True)
         ]
         fresh = encode_each(self.model, [u for part in todo for u in part], self.truncation)
         if fresh is None:
@@ -446,8 +445,18 @@ class HandoffPredictor:
             return None
         encoded = []
         for k, part in zip(kept, fresh.split([len(p) for p in todo]), strict=True):
-            encoded.append(torch.cat([k.rows[1:], part]) if isinstance(k, _WindowEncodings) else part)
+            encoded.append(part if k is None else torch.cat([k, part]))
         return encoded
+
+    def _kept_encodings(self, row: _Row) -> torch.Tensor | None:
+        """The encodings of the row's window but its new utterance ([N - 1, d]) where the
+        conversation holds them: its last window's, or at its first step past N its stream
+        state's (``MHCHModel.stream_encodings``, when that has all N)."""
+        state = None if row.conversation is None else row.conversation.state
+        if isinstance(state, _WindowEncodings):
+            return state.rows[1:]
+        streamed = None if state is None else self.model.stream_encodings(state)
+        return None if streamed is None or streamed.shape[0] != self.window else streamed[1:]
 
     def _stream_steps(self, rows: list[_Row]) -> list[tuple[UtteranceDecision, Any]]:
         """Rows within the slots: one ``stream_step_many`` over all of them where the model has
