@@ -222,3 +222,20 @@ def test_the_service_answers_past_the_slot_count(tmp_path: Path) -> None:
         assert scored.status_code == 200
         got = [d["transfer_probability"] for d in scored.json()["decisions"]]
         assert got == pytest.approx([d.probability for d in expected], abs=1e-6)
+
+
+def test_windows_of_several_long_dialogues_reuse_each_ones_encodings() -> None:
+    """Offline windows past N from kept encodings, dialogue after dialogue, with batches of
+    windows spanning two dialogues: each equals the model run on its window alone."""
+    model = tiny("dami", TINY_DAMI)
+    n = model.truncation.max_utterances
+    assert n is not None
+    dialogues = [long_dialogue(n + 9, seed=s, name=f"d{s}") for s in (4, 5, 6)]
+    decisions = predict_dialogues(model, dialogues, model.truncation, 0.5, batch_size=7)
+    with torch.no_grad():
+        for dialogue, got in zip(dialogues, decisions, strict=True):
+            assert len(got) == len(dialogue)
+            for t in (n, n + 4, len(dialogue) - 1):
+                window = Dialogue("w", dialogue.utterances[t - n + 1 : t + 1])
+                alone = model(collate([window], model.truncation)).transfer_probability[0, n - 1]
+                assert got[t].probability == pytest.approx(float(alone), abs=1e-6)

@@ -214,8 +214,9 @@ class DAMI(MHCHModel):
         check_encoded(encoded, batch, self.utterance_dim, "DAMI")
         return self._output_of_grid(self._slot_grid(encoded, batch), batch)
 
-    def stream_encodings(self, state: DamiStreamState) -> torch.Tensor:
-        return state.utterance_vectors  # the z_j, as encode_utterances gives them
+    def stream_encodings(self, state: DamiStreamState) -> torch.Tensor | None:
+        # the z_j, as encode_utterances gives them (in training mode they were dropped out)
+        return None if self.training else state.utterance_vectors
 
     def utterance_vectors(self, batch: Batch) -> torch.Tensor:
         """z_t for every real utterance of the batch, flat [N, 4H + 1], after dropout (streaming

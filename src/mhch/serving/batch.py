@@ -97,14 +97,20 @@ def _windowed_decisions(
     """(dialogue number, decision) for every utterance t > N (1-based) of every dialogue: the
     output at the last position of the window t-N+1..t, ``batch_size`` windows per forward."""
     todo = [(i, t) for i, d in enumerate(dialogues) for t in range(n, len(d.utterances))]
-    # every utterance of a long dialogue encoded once, not once per window it is in
-    encoded = {
-        i: encode_each(model, dialogues[i].utterances, truncation) for i in sorted({i for i, _ in todo})
-    }
+    # every utterance of a long dialogue encoded once, not once per window it is in; a dialogue's
+    # encodings are dropped after its last window (``todo`` is in dialogue order)
+    encoded: dict[int, torch.Tensor | None] = {}
+    has_encodings = True
     for start in range(0, len(todo), batch_size):
         chunk = todo[start : start + batch_size]
         windows = [dialogues[i].utterances[t - n + 1 : t + 1] for i, t in chunk]
-        rows = _window_rows([(encoded[i], t) for i, t in chunk], n)
+        for i in dict.fromkeys(i for i, _ in chunk):
+            if has_encodings and i not in encoded:
+                encoded[i] = encode_each(model, dialogues[i].utterances, truncation)
+                has_encodings = encoded[i] is not None  # a model without them: never ask again
+        rows = _window_rows([(encoded.get(i), t) for i, t in chunk], n) if has_encodings else None
+        for i in [i for i in encoded if i < chunk[-1][0]]:
+            del encoded[i]
         output = window_output(model, windows, truncation, rows)
         roles = [dialogues[i].utterances[t].role for i, t in chunk]
         decisions = decisions_at_last(output, len(chunk), n - 1, roles, threshold, [t for _, t in chunk])
@@ -179,9 +185,12 @@ def prepare_dialogues(run: LoadedRun, dialogues: Sequence[Dialogue], source: str
     """Dialogues as the run's model takes them: text tokenised with the run's vocabulary, or
     a clear error naming ``source`` when a token-id run gets text only."""
     if run.vocab is not None:
+        from mhch.serving.inputs import UtteranceChecker
         from mhch.text.prepare import apply_text
 
-        return list(apply_text(dialogues, run.vocab))
+        # what the live path computes: the trained features the model reads, no sentiment label
+        reads = UtteranceChecker(run.vocab, run.data_info, run.model.input_features()).required
+        return list(apply_text(dialogues, run.vocab, features=reads, sentiment_labels=False))
     if any(u.token_ids is None for d in dialogues for u in d.utterances):
         raise ValueError(
             f"{source}: has utterances without token ids, but run {run.config.model!r} was trained on "

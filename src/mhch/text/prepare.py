@@ -294,11 +294,22 @@ def apply_text(
     dialogues: Sequence[Dialogue],
     vocab: Vocabulary,
     text_options: TextOptions | dict[str, Any] | None = None,
+    *,
+    features: Collection[str] | None = None,
+    sentiment_labels: bool = True,
 ) -> list[Dialogue]:
     """Prepare new dialogues with a saved vocabulary (options default to the vocabulary's own;
-    the corpus language is always the vocabulary's)."""
-    path = _saved_path(vocab, text_options)
+    the corpus language is always the vocabulary's). ``features`` / ``sentiment_labels`` narrow
+    the work as for :func:`prepare_utterance`."""
+    path = _narrowed(_saved_path(vocab, text_options), features, sentiment_labels)
     return _fill_dialogues(dialogues, _tokenise_dialogues(dialogues, path), vocab, path)
+
+
+def _narrowed(path: _Path, features: Collection[str] | None, sentiment_labels: bool) -> _Path:
+    if features is None and sentiment_labels:
+        return path
+    kept = tuple(f for f in path.features if features is None or f in features)
+    return dataclasses.replace(path, features=kept, label_sentiment=sentiment_labels)
 
 
 def prepare_utterance(
@@ -315,10 +326,7 @@ def prepare_utterance(
     only those of the saved features (None: all), and ``sentiment_labels=False`` leaves the
     label unset instead of scoring the text for it. The features computed are still exactly
     the batch path's, so the model's input is unchanged."""
-    path = _saved_path(vocab, text_options)
-    if features is not None or not sentiment_labels:
-        kept = tuple(f for f in path.features if features is None or f in features)
-        path = dataclasses.replace(path, features=kept, label_sentiment=sentiment_labels)
+    path = _narrowed(_saved_path(vocab, text_options), features, sentiment_labels)
     if not _needs_text(utterance, "live", 0):
         return utterance
     return _fill(utterance, _tokenise(utterance.text or "", path), vocab, path)
