@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -38,3 +39,48 @@ def test_like_for_like_baselines_cost_as_their_backbone() -> None:
 
     assert family("rssn-cem-backbone") == "rssn" and family("dami-cem-backbone") == "dami"
     assert family("cem-rssn-full") == "rssn" and family("han") == "han"
+
+
+def _finished_run(out: Path, name: str, config: RunConfig, epochs: list[dict]) -> None:
+    run = out / "runs" / name
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(config.model_dump_json())
+    (run / "epochs.jsonl").write_text("".join(json.dumps(line) + "\n" for line in epochs))
+    (run / "metrics.json").write_text("{}")
+
+
+def test_complete_runs_in_the_output_directory_set_the_cost_of_their_setting(
+    tiny_jsonl: Path, tmp_path: Path
+) -> None:
+    from mhch.experiments.estimate import estimate_grid, measured_costs
+    from mhch.experiments.grid import GridRun
+
+    han = RunConfig(model="han", data=str(tiny_jsonl), epochs=3, batch_size=4)
+    bert = RunConfig(model="bert", data=str(tiny_jsonl), epochs=3, batch_size=4, model_params=TINY_BERT)
+    for seed, per_step in ((0, 0.2), (1, 0.4), (2, 0.3)):  # median 0.3 s per step
+        lines = [{"epoch": e, "steps": 5, "seconds": 5 * per_step} for e in (1, 2)]
+        _finished_run(tmp_path, f"han-{seed}", han.model_copy(update={"seed": seed}), lines)
+    mlm = [{"mlm_epoch": 1, "seconds": 30.0}, {"mlm_epoch": 2, "seconds": 30.0}]
+    _finished_run(tmp_path, "bert-0", bert, [*mlm, {"epoch": 1, "steps": 2, "seconds": 2.0}])
+    (tmp_path / "runs" / "broken").mkdir()
+    (tmp_path / "runs" / "broken" / "metrics.json").write_text("{}")  # no config: skipped
+    measured = measured_costs(tmp_path / "runs")
+
+    causal_han = han.model_copy(update={"seed": 5, "model_params": {"mode": "causal"}})
+    todo = [
+        GridRun(name="a", config=han.model_copy(update={"seed": 3})),
+        GridRun(name="b", config=causal_han),
+        GridRun(name="c", config=bert.model_copy(update={"seed": 1})),
+    ]
+    estimate = estimate_grid(todo, 2, calibrated=False, measured=measured)
+    by_name = {e.run.name: e for e in estimate.runs}
+    a, b, c = by_name["a"], by_name["b"], by_name["c"]
+    assert a.seconds == pytest.approx(a.epochs * a.steps_per_epoch * 0.3 + 4.0)
+    assert b.seconds == pytest.approx(a.seconds)  # another mode: the same model's runs
+    assert c.seconds == pytest.approx(c.epochs * c.steps_per_epoch * 1.0 + 60.0 + 4.0)
+    assert "measured by complete runs" in estimate.source
+    assert any("this setting" in n for n in estimate.notes)
+    assert any("the same model, data, batch and extra data" in n for n in estimate.notes)
+    # a setting no run has measured falls back as before
+    logreg = GridRun(name="d", config=RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))
+    assert estimate_grid([logreg], 1, calibrated=False, measured=measured).source.startswith("table")

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from mhch.experiments.estimate import GridEstimate, RunEstimate, estimate_grid
+from mhch.experiments.estimate import GridEstimate, RunEstimate, estimate_grid, measured_costs
 from mhch.experiments.progress import format_duration
 from mhch.training.identity import config_hash, identity
 
@@ -98,7 +98,8 @@ def dry_run(
     if plan.todo:
         if calibrate:
             err.print("calibrating: timing a few training steps per model setting ...")
-        estimate = estimate_grid([p.run for p in plan.todo], jobs, calibrated=calibrate)
+        measured = measured_costs(out_dir / "runs")  # what finished runs of these settings took
+        estimate = estimate_grid([p.run for p in plan.todo], jobs, calibrated=calibrate, measured=measured)
     summary = summarize_plan(plan, estimate)
     out.print(plan_table(summary, f"grid {escape(str(out_dir))}: {len(plan.runs)} runs"))
     for setting, text in summary.legend.items():

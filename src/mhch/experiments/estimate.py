@@ -15,14 +15,22 @@ per-unit costs come from one of:
   the default dimensions on the project's shared 2-core x86 machine (torch 2.13, one
   thread); rough, and far too high for grids with smaller dimensions (the quick profile),
   so the CLI calibrates unless told not to.
+
+Either is overridden, setting by setting, by what complete runs already in the grid's output
+directory measured (:func:`measured_costs`): their epochs' wall time per training step
+(validation included) and their masked-LM phase, median over the runs of the same setting, or
+failing that of the same model, data, batch size and extra data with other parameters.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from mhch.data.schema import Dialogue
 from mhch.experiments.grid import GridRun
@@ -111,6 +119,66 @@ def _cost_key(config: RunConfig) -> str:
     params = {k: v for k, v in config.model_params.items() if k not in ("eta_c", "eta_s")}
     # extra_train changes a masked-LM model's pretraining corpus, so its cost
     return f"{config.model}|{config.data}|{sorted(params.items())!r}|{config.batch_size}|{config.extra_train}"
+
+
+def _loose_key(config: RunConfig) -> str:
+    """:func:`_cost_key` without the model parameters (a causal mode costs about its faithful one)."""
+    return f"{config.model}|{config.data}|{config.batch_size}|{config.extra_train}"
+
+
+@dataclass(frozen=True)
+class MeasuredCosts:
+    """Unit costs measured by complete runs, by :func:`_cost_key` and by :func:`_loose_key`,
+    with how many runs each comes from."""
+
+    exact: dict[str, tuple[UnitCost, int]]
+    loose: dict[str, tuple[UnitCost, int]]
+
+    def lookup(self, config: RunConfig) -> tuple[UnitCost, int, bool] | None:
+        """(cost, runs, exact setting?) for a resolved config, or None."""
+        if (hit := self.exact.get(_cost_key(config))) is not None:
+            return hit[0], hit[1], True
+        if (hit := self.loose.get(_loose_key(config))) is not None:
+            return hit[0], hit[1], False
+        return None
+
+
+def _measured(lines: list[dict]) -> tuple[float, float, int] | None:
+    """(seconds per training step, masked-LM seconds, masked-LM passes) of one run's epochs.jsonl."""
+    per_step = [line["seconds"] / line["steps"] for line in lines if "epoch" in line and line.get("steps")]
+    if not per_step:
+        return None
+    mlm = [line["seconds"] for line in lines if "mlm_epoch" in line]
+    return statistics.median(per_step), sum(mlm), len(mlm)
+
+
+def measured_costs(runs_dir: Path) -> MeasuredCosts:
+    """What the complete runs under ``runs_dir`` (``OUT/runs``) cost, per setting: the median
+    over runs of each run's median seconds per training step (an epoch's wall time, validation
+    included, over its steps) and of its masked-LM phase. Unreadable records are skipped."""
+    samples: dict[str, list[tuple[float, float, int]]] = {}
+    loose: dict[str, list[tuple[float, float, int]]] = {}
+    for run in sorted(runs_dir.glob("*/metrics.json")) if runs_dir.is_dir() else []:
+        try:
+            config = RunConfig.model_validate_json((run.parent / "config.json").read_text()).resolved()
+            with (run.parent / "epochs.jsonl").open() as lines:
+                measured = _measured([json.loads(line) for line in lines if line.strip()])
+        except (OSError, ValueError):
+            continue
+        if measured is not None:
+            samples.setdefault(_cost_key(config), []).append(measured)
+            loose.setdefault(_loose_key(config), []).append(measured)
+
+    def cost(values: list[tuple[float, float, int]]) -> tuple[UnitCost, int]:
+        step = statistics.median(v[0] for v in values)
+        mlm = statistics.median(v[1] for v in values)
+        passes = max(v[2] for v in values)
+        # validation is inside the epochs' time; the test pass is left to STARTUP_SECONDS
+        return UnitCost(step, 0.0, pretraining_seconds=mlm, pretraining_steps=passes), len(values)
+
+    return MeasuredCosts(
+        exact={k: cost(v) for k, v in samples.items()}, loose={k: cost(v) for k, v in loose.items()}
+    )
 
 
 def table_cost(config: RunConfig) -> UnitCost | None:
@@ -233,16 +301,38 @@ def _has_pretraining(model: str) -> bool:
         return False
 
 
-def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True) -> GridEstimate:
-    """Cost of ``runs`` (pass only the runs still to do) on ``jobs`` workers."""
+def estimate_grid(
+    runs: Sequence[GridRun],
+    jobs: int,
+    *,
+    calibrated: bool = True,
+    measured: MeasuredCosts | None = None,
+) -> GridEstimate:
+    """Cost of ``runs`` (pass only the runs still to do) on ``jobs`` workers; ``measured``
+    (:func:`measured_costs`) wins over calibration and the table where it has the setting."""
     costs: dict[str, UnitCost] = {}
     sizes: dict[tuple[str, int, int, str | None], SplitSizes] = {}
     notes: list[str] = []
     out: list[RunEstimate] = []
+    from_runs = 0
     for run in runs:
         config = run.config.resolved()
         size_key = (config.data, config.fold, config.n_folds, config.extra_train)
         key = _cost_key(config)
+        hit = None if measured is None or key in costs else measured.lookup(config)
+        if hit is not None:
+            costs[key], n, exact = hit
+            from_runs += 1
+            mlm = (
+                f", masked-LM phase {format_duration(costs[key].pretraining_seconds)}"
+                if costs[key].pretraining_steps
+                else ""
+            )
+            notes.append(
+                f"{config.model} on {config.data}: measured on {n} complete run(s) of "
+                f"{'this setting' if exact else 'the same model, data, batch and extra data'} "
+                f"({costs[key].step_seconds:.2f} s per step{mlm})"
+            )
         if key not in costs:
             if calibrated:
                 costs[key], sizes[size_key] = calibrate(config)
@@ -256,7 +346,7 @@ def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True
                         f"{config.model}: its masked-LM pretraining is not counted (calibrate to count it)"
                     )
                 costs[key] = cost
-            if costs[key].pretraining_steps:
+            if costs[key].pretraining_steps and hit is None:
                 notes.append(
                     f"{config.model}{' with ' + config.extra_train if config.extra_train else ''}: "
                     f"includes a masked-LM phase of {costs[key].pretraining_steps} steps, about "
@@ -273,4 +363,9 @@ def estimate_grid(runs: Sequence[GridRun], jobs: int, *, calibrated: bool = True
         else "table: seconds per step measured once per model family at the default dimensions "
         "(rough; too high for smaller dimensions)"
     )
+    if from_runs:
+        source = (
+            f"measured by complete runs in the output directory for {from_runs} setting(s) (their "
+            f"wall time, so the load they ran under); {source} for the others"
+        )
     return GridEstimate(runs=out, jobs=jobs, source=source, notes=notes)
