@@ -22,6 +22,7 @@ from pathlib import Path
 
 from scipy import stats
 
+from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import TABLE1, TABLE3, model_label
 
 METRICS = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
@@ -31,8 +32,18 @@ Key = tuple[str, str, str, str]  # dataset, word vectors, model, params
 
 
 def _params(config: dict) -> str:
-    params = config.get("model_params") or {}
-    return ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(params.items())) or "-"
+    """The model parameters, and lr / weight_decay where a run changed its model's documented
+    ones (a rerun at another learning rate is its own row, never averaged with the documented one)."""
+    params = dict(sorted((config.get("model_params") or {}).items()))
+    try:
+        defaults = get_spec(config["model"]).training
+    except KeyError:
+        defaults = None
+    for field in ("lr", "weight_decay"):
+        value = config.get(field)
+        if defaults is not None and value is not None and value != getattr(defaults, field):
+            params[field] = value
+    return ", ".join(f"{k}={json.dumps(v)}" for k, v in params.items()) or "-"
 
 
 def _cell(values: list[float]) -> str:

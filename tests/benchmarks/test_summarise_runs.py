@@ -48,3 +48,22 @@ def test_the_command_line_prints_both_layouts(
         monkeypatch.setattr("sys.argv", ["summarise_runs.py", *argv])
         summarise.main()
         assert "| dami" in capsys.readouterr().out.lower()
+
+
+def test_a_rerun_at_another_learning_rate_is_its_own_row(summarise: ModuleType, tmp_path: Path) -> None:
+    import json
+
+    from mhch.catalog import get_spec
+
+    training = get_spec("lstmlca").training
+    documented = training.lr
+    for seed, lr, f1 in ((0, documented, 0.0), (1, documented, 0.0), (0, 1.5e-3, 0.5), (1, 1.5e-3, 0.52)):
+        run = write_run(
+            tmp_path, "lstmlca", "makeup2", seed, {"f1": f1}, params={"x": lr} if lr != documented else None
+        )
+        config = json.loads((run / "config.json").read_text())
+        config |= {"lr": lr, "weight_decay": training.weight_decay, "model_params": {}}
+        (run / "config.json").write_text(json.dumps(config))
+    lines = summarise.paper_table(summarise.load([str(tmp_path)]), 3, "makeup2")
+    rows = [line.split(" | ") for line in lines[2:] if line.startswith("| LSTMLCA")]
+    assert sorted((r[1], r[6]) for r in rows) == [("-", "0.0 ± 0.0"), ("lr=0.0015", "51.0 ± 1.4")]
