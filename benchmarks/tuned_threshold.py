@@ -9,8 +9,9 @@ directory `mhch train` / `mhch reproduce` wrote; records without weights are lis
 it loads the selected weights, predicts the validation and test parts of the run's own split,
 chooses the F1-best threshold on validation (``choose_threshold``, what ``mhch threshold RUN
 --target f1`` records) and computes the test metrics at that threshold. Nothing is written into
-either directory: the per-run results go to DIR/tuned-threshold.json (``--out`` to change it), and
-a Markdown table of mean ± sd per model setting is printed. The test part never informs the choice.
+either directory: the per-run results go to DIR/tuned-threshold.json (``--out`` to change it; runs
+already in that file are kept, not redone), and a Markdown table of mean ± sd per model setting is
+printed. The test part never informs the choice.
 """
 
 from __future__ import annotations
@@ -68,6 +69,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="default: RECORDS/tuned-threshold.json")
     args = parser.parse_args()
 
+    out = args.out or args.records / "tuned-threshold.json"
+    # runs already in the output file are not redone (a run's weights never change once complete)
+    done: dict[str, dict] = json.loads(out.read_text()) if out.exists() else {}
     results: dict[str, dict] = {}
     for record in sorted((args.records / "runs").iterdir()):
         if not (record / "metrics.json").exists():
@@ -75,6 +79,9 @@ def main() -> None:
         weights = args.weights / record.name
         if not (weights / "best.safetensors").exists():
             print(f"skipped {record.name}: no weights under {weights}")
+            continue
+        if record.name in done:
+            results[record.name] = done[record.name]
             continue
         config = json.loads((record / "config.json").read_text())
         at_half = json.loads((record / "metrics.json").read_text())
@@ -87,7 +94,7 @@ def main() -> None:
             **tuned(weights),
         }
         print(f"{record.name}: threshold {results[record.name]['threshold']:.3f}")
-    write_json_atomic(args.out or args.records / "tuned-threshold.json", results)
+    write_json_atomic(out, results)
 
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in results.values():
