@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -28,6 +29,9 @@ from mhch.experiments.paper_numbers import model_label
 from mhch.serving.threshold import choose_threshold
 from mhch.training.data import split_part_for_run
 from mhch.training.rundir import load_run
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from summarise_runs import _params as setting_label  # noqa: E402  (a sibling script, not a package)
 
 METRICS = ("f1", "macro_f1", "gt_1", "ic")
 HEADER = ("F1", "Mac.F1", "GT-I", "IC")
@@ -87,7 +91,7 @@ def main() -> None:
         at_half = json.loads((record / "metrics.json").read_text())
         results[record.name] = {
             "model": config["model"],
-            "model_params": config.get("model_params") or {},
+            "setting": setting_label(config),  # summarise_runs' params column
             "seed": config["seed"],
             "fold": config["fold"],
             "argmax": {k: at_half[k] for k in METRICS},
@@ -98,7 +102,7 @@ def main() -> None:
 
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in results.values():
-        groups[(r["model"], json.dumps(r["model_params"], sort_keys=True))].append(r)
+        groups[(r["model"], r["setting"])].append(r)
     head = " | ".join(f"{h} at 0.5 | {h} tuned" for h in HEADER)
     print(f"\n| model | params | n | threshold (min-max) | {head} |")
     print("|---|---|---|---|" + "---|" * (2 * len(HEADER)))
@@ -109,10 +113,8 @@ def main() -> None:
             cells += [_cell([r["argmax"][metric] for r in runs]), _cell([r["test"][metric] for r in runs])]
         thresholds = [r["threshold"] for r in runs]
         tuned_f1 = statistics.mean(r["test"]["f1"] for r in runs)
-        shown = "-" if params == "{}" else params
-        line = (
-            f"| {model_label(model)} | {shown} | {len(runs)} | {min(thresholds):.2f}-{max(thresholds):.2f} | "
-        )
+        spread = f"{min(thresholds):.2f}-{max(thresholds):.2f}"
+        line = f"| {model_label(model)} | {params} | {len(runs)} | {spread} | "
         rows.append((-tuned_f1, line + " | ".join(cells) + " |"))
     for _, line in sorted(rows):
         print(line)
