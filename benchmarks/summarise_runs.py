@@ -31,7 +31,7 @@ HEADER = ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III", "IC", "AUC")
 Key = tuple[str, str, str, str]  # dataset, word vectors, model, params
 
 
-def _params(config: dict) -> str:
+def setting_label(config: dict) -> str:
     """The model parameters, and lr / weight_decay where a run changed its model's documented
     ones (a rerun at another learning rate is its own row, never averaged with the documented one)."""
     params = dict(sorted((config.get("model_params") or {}).items()))
@@ -71,7 +71,8 @@ def load(outs: list[str]) -> dict[Key, dict[tuple[int, int], dict]]:
             meta_path = run / "meta.json"
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
-            key = (config["data"], config.get("word_vectors", "dataset"), config["model"], _params(config))
+            vectors = config.get("word_vectors", "dataset")
+            key = (config["data"], vectors, config["model"], setting_label(config))
             groups[key][(config["fold"], config["seed"])] = metrics
     return groups
 

@@ -31,7 +31,7 @@ from mhch.training.data import split_part_for_run
 from mhch.training.rundir import load_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from summarise_runs import _params as setting_label  # noqa: E402  (a sibling script, not a package)
+from summarise_runs import setting_label  # noqa: E402  (a sibling script, not a package)
 
 METRICS = ("f1", "macro_f1", "gt_1", "ic")
 HEADER = ("F1", "Mac.F1", "GT-I", "IC")

@@ -104,11 +104,17 @@ def masked_softmax(scores: torch.Tensor, keep: torch.Tensor, dim: int = -1) -> t
 def check_encoded(encoded: torch.Tensor, batch: Batch, width: int, model: str) -> None:
     """``forward_encoded``'s input: one row of ``width`` per real utterance of ``batch``."""
     rows = int(batch.mask.sum())
-    if encoded.dim() != 2 or encoded.shape != (rows, width):
+    if encoded.shape != (rows, width):
         raise ValueError(
             f"{model}.forward_encoded: encoded must be [{rows}, {width}] (one row per real "
             f"utterance of the batch), got {list(encoded.shape)}"
         )
+
+
+def one_live_utterance(model: torch.nn.Module, batch: Batch) -> bool:
+    """Whether ``encode_utterances`` may use the model's single-row stream kernels: one
+    utterance, eval mode, no autograd (their lookup tables are inference tensors)."""
+    return not (model.training or torch.is_grad_enabled()) and batch.mask.shape == (1, 1)
 
 
 class MHCHModel(torch.nn.Module):

@@ -42,7 +42,14 @@ from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 
 from mhch.data.batching import Batch, Truncation
 from mhch.data.schema import FEATURE_POS, FEATURE_SENTIMENT_SCORE, FEATURE_TERM_FREQUENCY
-from mhch.models.base import MASK_FILL, MHCHModel, ModelOutput, check_encoded, masked_softmax
+from mhch.models.base import (
+    MASK_FILL,
+    MHCHModel,
+    ModelOutput,
+    check_encoded,
+    masked_softmax,
+    one_live_utterance,
+)
 from mhch.models.encoders import PackedBiLSTM, dropout_real
 from mhch.models.flat import FlatTokens, segment_sum
 from mhch.models.layers import (
@@ -204,8 +211,7 @@ class DAMI(MHCHModel):
 
     def encode_utterances(self, batch: Batch) -> torch.Tensor:
         self._check_batch(batch)
-        if not (self.training or torch.is_grad_enabled()) and batch.mask.shape == (1, 1):
-            # one live utterance: the single-row stream kernels (their tables are inference tensors)
+        if one_live_utterance(self, batch):
             return self._stream_utterance_vector(batch)
         return self._encode_batch(batch)
 

@@ -44,6 +44,7 @@ from mhch.models.base import (
     customer_sentiment_nll,
     handoff_nll,
     masked_softmax,
+    one_live_utterance,
     satisfaction_nll,
 )
 from mhch.models.encoders import PackedBiLSTM, dropout_real
@@ -394,8 +395,7 @@ class RSSN(MHCHModel):
         """[a; s] of every real utterance, flat [R, 4H]: the token encoder's part (CEM's
         utterance head, when configured, is applied on the slot grid as offline)."""
         self._check_batch(batch)
-        if not (self.training or torch.is_grad_enabled()) and batch.mask.shape == (1, 1):
-            # one live utterance: the single-row stream kernels (their tables are inference tensors)
+        if one_live_utterance(self, batch):
             return self._stream_token_vector(batch)
         return self._encode_batch(batch)
 
