@@ -46,6 +46,22 @@ def setting_label(config: dict) -> str:
     return ", ".join(f"{k}={json.dumps(v)}" for k, v in params.items()) or "-"
 
 
+def data_label(config: dict) -> str:
+    """The dataset, and the extra training dialogues (and their labels) a run added to it."""
+    extra = config.get("extra_train")
+    if not extra:
+        return config["data"]
+    labels = config.get("extra_train_labels")
+    return f"{config['data']}+{extra}" + (f" ({labels})" if labels else "")
+
+
+def vectors_label(config: dict) -> str:
+    """The embedding start, and the extra text word2vec read."""
+    vectors = config.get("word_vectors", "dataset")
+    text = config.get("word2vec_extra_text")
+    return f"{vectors}+{text} text" if text else vectors
+
+
 def _cell(values: list[float]) -> str:
     if len(values) == 1:
         return f"{100 * values[0]:.1f}"
@@ -71,8 +87,7 @@ def load(outs: list[str]) -> dict[Key, dict[tuple[int, int], dict]]:
             meta_path = run / "meta.json"
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
-            vectors = config.get("word_vectors", "dataset")
-            key = (config["data"], vectors, config["model"], setting_label(config))
+            key = (data_label(config), vectors_label(config), config["model"], setting_label(config))
             groups[key][(config["fold"], config["seed"])] = metrics
     return groups
 
@@ -132,7 +147,7 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
     paper_keys = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3")
     rows = []
     for (d, _vectors, model, params), runs in groups.items():
-        if d != data:
+        if d.split("+", 1)[0] != data:  # with any extra training dialogues (Table 3's bert-lstm)
             continue
         values = list(runs.values())
         ours = [statistics.mean(m[k] for m in values) * 100 for k in metrics]

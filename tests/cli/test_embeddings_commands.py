@@ -49,3 +49,29 @@ def test_the_default_file_goes_under_runs(
     assert result.exit_code == 0, result.output
     assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4.npy").is_file()
     assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4.json").is_file()
+
+
+def test_extra_text_gives_the_vectors_of_a_run_with_word2vec_extra_text(tmp_path: Path) -> None:
+    from ssa_corpus import write_random_corpus
+
+    corpus = write_random_corpus(tmp_path / "data")
+    out = tmp_path / "ssa.npy"
+    args = ["embeddings", "train", "makeup2", "--data-dir", str(corpus), "--dim", "8", "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, "--extra-text", "ssa-makeup-train"])
+    assert result.exit_code == 0, result.output
+    assert "+ 30 of ssa-makeup-train (text only)" in result.output
+    matrix, record = load_vectors(out)
+    assert record["extra_text"]["data"] == "ssa-makeup-train"
+
+    rssn = {"embedding_dim": 8, "rnn_dim": 4, "dense_dim": 8, "attention_size": 4, "heads": 2, "ff_dim": 8,
+            "slots": 8}  # fmt: skip
+    config = RunConfig(
+        model="rssn", data="makeup2", data_dir=str(corpus), model_params=rssn, epochs=1, batch_size=8,
+        max_steps_per_epoch=1, word_vectors="word2vec", word2vec_extra_text="ssa-makeup-train",
+    )  # fmt: skip
+    train_run(config, tmp_path / "run", progress=False)
+    from_run, _ = load_vectors(tmp_path / "run" / "word_vectors.npy")
+    assert from_run.tobytes() == matrix.tobytes()
+
+    bad = CliRunner().invoke(app, [*args, "--extra-text", "clothing"])
+    assert bad.exit_code != 0 and "not a dataset that extends" in bad.output

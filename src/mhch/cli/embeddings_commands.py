@@ -37,6 +37,12 @@ def train_embeddings(
     text: list[str] | None = typer.Option(
         None, "--text", help="Raw-text option key=value, as for `mhch train` (raw-text data only)."
     ),
+    extra_text: str | None = typer.Option(
+        None,
+        "--extra-text",
+        help="Add this dataset's utterances to the corpus (ssa-makeup-train for makeup2), as a run's "
+        "--word2vec-extra-text does.",
+    ),
     out: Path | None = typer.Option(
         None,
         "--out",
@@ -49,7 +55,7 @@ def train_embeddings(
     with --word-vectors word2vec trains for the same fold."""
     from mhch.text.word2vec import save_vectors
     from mhch.training.data import prepare_split
-    from mhch.training.word_vectors import split_vectors
+    from mhch.training.word_vectors import load_extra_text, split_vectors
 
     started = time.perf_counter()
     try:
@@ -59,15 +65,18 @@ def train_embeddings(
         if path.suffix != ".npy":
             raise ValueError(f"--out {path}: give a .npy file name (the record goes beside it as .json)")
         prepared = prepare_split(data, data_dir, fold, n_folds, parse_params(text))
-        matrix, record = split_vectors(prepared, params)
+        extra = load_extra_text(extra_text, prepared, data_dir)
+        matrix, record = split_vectors(prepared, params, extra)
         record_file = save_vectors(path, matrix, record)
     except LIBRARY_ERRORS as err:
         raise _library_error(err) from None
     typer.echo(prepared.description)
+    added = record["extra_text"]
+    extra_note = "" if added is None else f" + {added['dialogues']} of {added['data']} (text only)"
     typer.echo(
         f"word2vec {'CBOW' if params.sg == 0 else 'skip-gram'} {params.dim}-d, window {params.window}, "
         f"{params.epochs} epochs, seed {params.seed}, gensim {record['gensim_version']}: "
-        f"{record['dialogues']} training dialogues, {record['sentences']} utterances, "
+        f"{record['dialogues']} training dialogues{extra_note}, {record['sentences']} utterances, "
         f"{record['tokens']} tokens, {record['trained_rows']} of {record['vocab_size']} rows trained "
         f"(the rest zero) in {record['seconds']:.1f} s"
     )

@@ -191,6 +191,12 @@ def train(
         "--extra-train-labels",
         help="'silver': label them by the sentiment rule (docs/data.md §11.3); default: no handoff labels.",
     ),
+    word2vec_extra_text: str | None = typer.Option(
+        None,
+        "--word2vec-extra-text",
+        help="Add this dataset's utterances to word2vec's corpus only, with --word-vectors word2vec "
+        "(ssa-makeup-train for makeup2; never trained on, validated or tested).",
+    ),
     device: str = typer.Option("cpu", "--device", help="torch device."),
     out: Path | None = typer.Option(
         None, "--out", help="Run directory (default runs/MODEL-DATA-foldK-seedS)."
@@ -223,6 +229,7 @@ def train(
             word_vectors=word_vectors,
             extra_train=extra_train,
             extra_train_labels=extra_train_labels,
+            word2vec_extra_text=word2vec_extra_text,
             device=device,
         )
         run_dir = out if out is not None else default_out_dir(model, data, fold, seed)

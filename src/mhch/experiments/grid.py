@@ -69,6 +69,7 @@ OVERRIDABLE = (
     "device",
     "extra_train",
     "extra_train_labels",
+    "word2vec_extra_text",
 )
 
 

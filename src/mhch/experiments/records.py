@@ -35,6 +35,7 @@ TRAINING_FIELDS: tuple[str, ...] = (
     "word_vectors",
     "extra_train",
     "extra_train_labels",
+    "word2vec_extra_text",
 )
 
 

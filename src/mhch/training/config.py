@@ -47,6 +47,10 @@ class RunConfig(BaseModel):
     # "silver" = the gold-sentiment rule's (mhch.data.silver; a proxy, never a default).
     extra_train: str | None = None
     extra_train_labels: Literal["silver"] | None = None
+    # A dataset in ``data``'s word ids whose utterances join the word2vec corpus only (with
+    # word_vectors "word2vec" / "word2vec-only"; never the epochs, validation or test), e.g.
+    # "ssa-makeup-train": more unlabelled text for the vectors (mhch.training.word_vectors).
+    word2vec_extra_text: str | None = None
     device: str = "cpu"
 
     @model_validator(mode="after")
@@ -63,6 +67,11 @@ class RunConfig(BaseModel):
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
         if self.extra_train_labels is not None and self.extra_train is None:
             raise ValueError(f"extra_train_labels={self.extra_train_labels!r} needs extra_train (a dataset)")
+        if self.word2vec_extra_text is not None and self.word_vectors == "dataset":
+            raise ValueError(
+                f"word2vec_extra_text={self.word2vec_extra_text!r} adds text to word2vec's corpus, so it "
+                "needs word_vectors 'word2vec' or 'word2vec-only' (it is 'dataset')"
+            )
         weight = self.handoff_class_weight
         if weight is not None and not (weight > 0 and math.isfinite(weight)):
             raise ValueError(f"handoff_class_weight must be a finite number > 0, got {weight}")

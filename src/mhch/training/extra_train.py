@@ -67,31 +67,39 @@ def check_extra_train_model(model: str) -> None:
         )
 
 
+def load_extension(option: str, name: str, dataset: str, split: Split, data_dir: str | None) -> Any:
+    """The dataset ``name`` (the run config's ``option`` names it), which must extend ``dataset``
+    (be in its word ids), checked for dialogues equal to one of the split's validation or test
+    ones; the loaded dataset (its ``all_dialogues()``, ``fingerprint`` and ``vocab_size``)."""
+    spec = DATASETS.get(name)
+    if spec is None or spec.extends is None:
+        usable = ", ".join(s.name for s in DATASETS.values() if s.extends is not None)
+        raise ValueError(f"{option} {name!r} is not a dataset that extends another (usable: {usable})")
+    if spec.extends != dataset:
+        raise ValueError(
+            f"{option} {name!r} is in the word ids of {spec.extends!r}, not of {dataset!r}; "
+            f"it can only extend runs on {spec.extends!r}"
+        )
+    extension = load_dataset(name, data_dir=data_dir)
+    # The derivation drops eval/test duplicates; this guards every fold's validation and test.
+    held_out = {content_key(d) for d in (*split.validation, *split.test)}
+    leaked = [d.id for d in extension.all_dialogues() if content_key(d) in held_out]
+    if leaked:
+        raise ValueError(
+            f"{option} {name!r}: {len(leaked)} dialogue(s) equal a validation or test dialogue of "
+            f"{dataset!r} (first: {leaked[0]}); refusing to train on them"
+        )
+    return extension
+
+
 def load_extra_train(config: RunConfig, dataset: str, split: Split) -> ExtraTrain | None:
     """The extra training dialogues of ``config`` for a run on the dataset named ``dataset``, or None."""
     name = config.extra_train
     if name is None:
         return None
     check_extra_train_model(config.model)
-    spec = DATASETS.get(name)
-    if spec is None or spec.extends is None:
-        usable = ", ".join(s.name for s in DATASETS.values() if s.extends is not None)
-        raise ValueError(f"extra_train {name!r} is not a dataset that extends another (usable: {usable})")
-    if spec.extends != dataset:
-        raise ValueError(
-            f"extra_train {name!r} is in the word ids of {spec.extends!r}, not of {dataset!r}; "
-            f"it can only extend runs on {spec.extends!r}"
-        )
-    extra = load_dataset(name, data_dir=config.data_dir)
+    extra = load_extension("extra_train", name, dataset, split, config.data_dir)
     dialogues = extra.all_dialogues()
-    # The derivation drops eval/test duplicates; this guards every fold's validation and test.
-    held_out = {content_key(d) for d in (*split.validation, *split.test)}
-    leaked = [d.id for d in dialogues if content_key(d) in held_out]
-    if leaked:
-        raise ValueError(
-            f"extra_train {name!r}: {len(leaked)} dialogue(s) equal a validation or test dialogue of "
-            f"{dataset!r} (first: {leaked[0]}); refusing to train on them"
-        )
     labelled = (
         with_silver_labels(dialogues) if config.extra_train_labels == "silver" else _unlabelled(dialogues)
     )

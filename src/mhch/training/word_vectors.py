@@ -7,13 +7,15 @@
 - ``"word2vec"``: the dataset's own vectors, else word2vec trained on the run's training part;
 - ``"word2vec-only"``: that word2vec even where the dataset has vectors.
 
-word2vec is trained on the utterances of the training part only, never on validation or test,
-with the ids the run itself trains on (:func:`split_vectors`); ``mhch embeddings train`` calls the
-same function, so its file for a fold equals the one a run of that fold trains. The vectors'
-dimension is the model's ``embedding_dim`` (200 for DAMI and RSSN, as the originals' vectors).
-A run keeps them in its directory (``word_vectors.npy`` + ``.json``, derived data, never
-committed), reuses them when it resumes, and records in meta.json's ``word_vectors`` which
-vectors it used. A model without an embedding table (``logreg``) uses none, whatever the option.
+word2vec is trained on the utterances of the training part only, never on validation or test
+(plus, with ``RunConfig.word2vec_extra_text``, those of an unlabelled dataset in the same word
+ids, such as ``ssa-makeup-train``: :class:`ExtraText`), with the ids the run itself trains on
+(:func:`split_vectors`); ``mhch embeddings train`` calls the same function, so its file for a fold
+equals the one a run of that fold trains. The vectors' dimension is the model's ``embedding_dim``
+(200 for DAMI and RSSN, as the originals' vectors). A run keeps them in its directory
+(``word_vectors.npy`` + ``.json``, derived data, never committed), reuses them when it resumes,
+and records in meta.json's ``word_vectors`` which vectors it used. A model without an embedding
+table (``logreg``) uses none, whatever the option.
 """
 
 from __future__ import annotations
@@ -28,9 +30,17 @@ from pydantic import ValidationError
 
 from mhch.catalog import get_spec
 from mhch.data.schema import Dialogue
-from mhch.text.word2vec import Word2VecParams, ids_fingerprint, load_vectors, save_vectors, train_word2vec
+from mhch.text.word2vec import (
+    Word2VecParams,
+    ids_fingerprint,
+    load_vectors,
+    matrix_fingerprint,
+    save_vectors,
+    train_word2vec,
+)
 from mhch.training.config import RunConfig
 from mhch.training.data import PreparedData
+from mhch.training.extra_train import load_extension
 from mhch.training.rundir import WORD_VECTORS, RunDirError
 
 # Sources a run's meta.json can name.
@@ -63,12 +73,63 @@ def model_embedding_dim(model: str, params: dict[str, Any]) -> int | None:
     return None
 
 
-def split_vectors(data: PreparedData, params: Word2VecParams) -> tuple[np.ndarray, dict[str, Any]]:
-    """word2vec on the training part of ``data``'s split (never validation or test), one row per
-    token id of the run's table; the record also names the data, fold and part it came from."""
+@dataclasses.dataclass(frozen=True)
+class ExtraText:
+    """Unlabelled dialogues whose utterances join word2vec's corpus only (RunConfig.word2vec_extra_text)."""
+
+    name: str
+    dialogues: list[Dialogue]
+    fingerprint: str
+    vocab_size: int  # its ids run up to this (fresh ids beyond the run's table included)
+
+    def to_record(self) -> dict[str, Any]:
+        return {
+            "data": self.name,
+            "fingerprint": self.fingerprint,
+            "dialogues": len(self.dialogues),
+            "utterances": sum(len(d) for d in self.dialogues),
+        }
+
+
+def load_extra_text(name: str | None, data: PreparedData, data_dir: str | None) -> ExtraText | None:
+    """The ``word2vec_extra_text`` dataset for a run on ``data``: one in its word ids (it extends
+    it) with no dialogue equal to a validation or test one of the split; None for no name."""
+    if name is None:
+        return None
+    extension = load_extension("word2vec_extra_text", name, data.dataset_name, data.split, data_dir)
+    return ExtraText(name, extension.all_dialogues(), extension.fingerprint, int(extension.vocab_size))
+
+
+def _corpus(data: PreparedData, extra: ExtraText | None) -> list[list[int]]:
+    """word2vec's sentences: the split's training part, then any extra text; never validation or test."""
+    return training_sequences(data.split.train) + (training_sequences(extra.dialogues) if extra else [])
+
+
+def split_vectors(
+    data: PreparedData, params: Word2VecParams, extra: ExtraText | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """word2vec on the training part of ``data``'s split (never validation or test), plus the
+    utterances of ``extra`` if given, one row per token id of the run's table; the record also
+    names the data, fold and part it came from, and the extra text."""
     split = data.split
+    rows = data.data_info.vocab_size
     started = time.perf_counter()
-    matrix, record = train_word2vec(training_sequences(split.train), data.data_info.vocab_size, params)
+    # extra text may hold ids past the run's table (words only it has): they are context for
+    # word2vec, but no row of the table
+    vocab = max(rows, extra.vocab_size) if extra is not None else rows
+    matrix, record = train_word2vec(_corpus(data, extra), vocab, params)
+    if vocab > rows:
+        matrix = np.ascontiguousarray(matrix[:rows])
+        trained = int(np.count_nonzero(np.any(matrix != 0.0, axis=1)))
+        record.update(
+            {
+                "vocab_size": rows,
+                "trained_rows": trained,
+                "zero_rows": rows - trained,
+                "matrix_sha256": matrix_fingerprint(matrix),
+                "corpus_vocab_size": vocab,
+            }
+        )
     record.update(
         {
             "data": data.dataset_name,
@@ -78,6 +139,7 @@ def split_vectors(data: PreparedData, params: Word2VecParams) -> tuple[np.ndarra
             "n_folds": getattr(split, "n_folds", None),
             "part": "train",
             "dialogues": len(split.train),
+            "extra_text": None if extra is None else extra.to_record(),
             "seconds": round(time.perf_counter() - started, 3),
         }
     )
@@ -85,7 +147,7 @@ def split_vectors(data: PreparedData, params: Word2VecParams) -> tuple[np.ndarra
 
 
 def _stored_vectors(
-    path: Path, data: PreparedData, params: Word2VecParams
+    path: Path, data: PreparedData, params: Word2VecParams, extra: ExtraText | None
 ) -> tuple[np.ndarray, dict[str, Any]] | None:
     """The vectors an earlier attempt of this run wrote, or None if there are none; refuses
     vectors trained on other ids or with other settings."""
@@ -93,7 +155,7 @@ def _stored_vectors(
         return None
     matrix, record = load_vectors(path)
     expected = {
-        "input_sha256": ids_fingerprint(training_sequences(data.split.train)),
+        "input_sha256": ids_fingerprint(_corpus(data, extra)),
         "params": params.to_dict(),
         "vocab_size": data.data_info.vocab_size,
     }
@@ -117,13 +179,19 @@ def resolve_word_vectors(
     meta: dict[str, Any] = {"option": option, "file": None, "record": None}
     if dim is None:
         return data, {**meta, "source": SOURCE_NONE}
+    if option == "word2vec" and shipped is not None and config.word2vec_extra_text is not None:
+        raise ValueError(
+            f"word2vec_extra_text={config.word2vec_extra_text!r}: {data.dataset_name!r} ships its own "
+            "vectors, which word_vectors 'word2vec' uses, so no word2vec is trained; use 'word2vec-only'"
+        )
     if option == "dataset" or (option == "word2vec" and shipped is not None):
         return data, {**meta, "source": SOURCE_DATASET if shipped is not None else SOURCE_RANDOM}
     params = Word2VecParams(dim=dim)
+    extra = load_extra_text(config.word2vec_extra_text, data, config.data_dir)
     path = run_dir / WORD_VECTORS
-    stored = _stored_vectors(path, data, params)
+    stored = _stored_vectors(path, data, params, extra)
     if stored is None:
-        matrix, record = split_vectors(data, params)
+        matrix, record = split_vectors(data, params, extra)
         save_vectors(path, matrix, record)
         record = {**record, "file": path.name}
     else:
