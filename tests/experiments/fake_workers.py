@@ -24,3 +24,13 @@ def fake_train(config: dict[str, Any], run_dir: str) -> dict[str, float]:
     )
     (path / "metrics.json").write_text(json.dumps(metrics), encoding="utf-8")
     return metrics
+
+
+def slow_train(config: dict[str, Any], run_dir: str) -> dict[str, float]:
+    """Writes this worker's pid beside the run directory, then trains "forever" (60 s)."""
+    import time
+
+    Path(run_dir).parent.mkdir(parents=True, exist_ok=True)
+    Path(f"{run_dir}.pid").write_text(str(os.getpid()), encoding="utf-8")
+    time.sleep(60)
+    return {}

@@ -4,7 +4,12 @@ test_end_to_end.py.)"""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -100,3 +105,55 @@ def test_an_interrupted_grid_resumes_with_the_runs_not_complete(tmp_path: Path) 
     assert sorted(r.job.config.seed for r in results) == [1, 2]
     assert [p.status for p in plan_grid(spec, out).runs] == ["complete"] * 3
     assert execute_plan(plan_grid(spec, out), LocalExecutor(jobs=2, worker=fake_train)) == []
+
+
+GRID_PROCESS = """
+import sys
+from pathlib import Path
+sys.path[:0] = {paths!r}
+from fake_workers import slow_train
+from mhch.experiments.executors import LocalExecutor, RunJob
+from mhch.training.config import RunConfig
+jobs = [RunJob(RunConfig(model="rssn", data="synth", seed=s), Path({root!r}) / f"seed{{s}}") for s in (1, 2)]
+LocalExecutor(jobs=2, worker=slow_train).run(jobs)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by init) counts as gone
+    with contextlib.suppress(OSError):
+        if Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] == "Z":
+            return False
+    return True
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_local_workers_end_with_the_grid_process(tmp_path: Path, sig: str) -> None:
+    """Killing `mhch reproduce` (kill, a scheduler's SIGTERM) must not leave its workers training
+    on, unwatched, in run directories the next invocation resumes."""
+    here = str(Path(__file__).parent)
+    code = GRID_PROCESS.format(paths=[here, *sys.path], root=str(tmp_path))
+    grid = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        pid_files = [tmp_path / "seed1.pid", tmp_path / "seed2.pid"]
+        deadline = time.monotonic() + 60
+        while not all(f.exists() and f.read_text() for f in pid_files):
+            assert time.monotonic() < deadline, "the workers never started"
+            assert grid.poll() is None, "the grid process ended early"
+            time.sleep(0.1)
+        workers = [int(f.read_text()) for f in pid_files]
+        assert all(_alive(w) for w in workers)
+        grid.send_signal(getattr(signal, sig))
+        grid.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while any(_alive(w) for w in workers):
+            assert time.monotonic() < deadline, f"workers {workers} outlived the grid process"
+            time.sleep(0.2)
+    finally:
+        if grid.poll() is None:
+            grid.kill()

@@ -140,8 +140,27 @@ def _future_outcome(future: Future[Outcome]) -> Outcome:
         return None, f"worker process failed: {err!r}"
 
 
+PARENT_CHECK_SECONDS = 2.0  # how often a local worker checks that the grid process still runs
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A local worker's initializer: end this worker soon after the grid process that started
+    it is gone (``kill``, a scheduler's SIGTERM or SIGKILL), instead of training on, unwatched,
+    in a run directory that the next ``mhch reproduce`` resumes. Its run keeps its last
+    checkpoint (written atomically) and resumes from there."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_SECONDS)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 class LocalExecutor:
-    """Worker processes on this machine (``spawn`` start method, so each run starts clean)."""
+    """Worker processes on this machine (``spawn`` start method, so each run starts clean);
+    they end with the grid process (:func:`_exit_with_parent`)."""
 
     def __init__(self, jobs: int | None = None, worker: Worker = train_in_worker) -> None:
         self.jobs = max(1, jobs or default_jobs())
@@ -152,7 +171,12 @@ class LocalExecutor:
             return []
         in_flight: dict[Future[Outcome], tuple[RunJob, float]] = {}
         workers = min(self.jobs, len(jobs))
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+        pool = ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=get_context("spawn"),
+            initializer=_exit_with_parent,
+            initargs=(os.getpid(),),
+        )
         try:
             results = _schedule(
                 jobs,
