@@ -55,9 +55,13 @@ def data_label(config: dict) -> str:
     return f"{config['data']}+{extra}" + (f" ({labels})" if labels else "")
 
 
-def vectors_label(config: dict) -> str:
-    """The embedding start, and the extra text word2vec read."""
-    vectors = config.get("word_vectors", "dataset")
+def vectors_label(config: dict, meta: dict) -> str:
+    """The config's word_vectors option, or where the table started where that says more (meta.json:
+    random, word2vec), and the extra text word2vec read."""
+    option = config.get("word_vectors", "dataset")
+    source = (meta.get("word_vectors") or {}).get("source")
+    # a model without a table keeps the option, so it is compared with the models beside it
+    vectors = source if source in ("random", "word2vec") else option
     text = config.get("word2vec_extra_text")
     return f"{vectors}+{text} text" if text else vectors
 
@@ -87,7 +91,7 @@ def load(outs: list[str]) -> dict[Key, dict[tuple[int, int], dict]]:
             meta_path = run / "meta.json"
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
-            key = (data_label(config), vectors_label(config), config["model"], setting_label(config))
+            key = (data_label(config), vectors_label(config, meta), config["model"], setting_label(config))
             groups[key][(config["fold"], config["seed"])] = metrics
     return groups
 
