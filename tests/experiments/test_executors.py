@@ -132,13 +132,14 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="POSIX signals")
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL", "SIGINT"])
 def test_local_workers_end_with_the_grid_process(tmp_path: Path, sig: str) -> None:
-    """Killing `mhch reproduce` (kill, a scheduler's SIGTERM) must not leave its workers training
-    on, unwatched, in run directories the next invocation resumes."""
+    """Killing `mhch reproduce` (kill, a scheduler's SIGTERM, SIGINT sent to it alone) must not
+    leave its workers training on, unwatched, in run directories the next invocation resumes."""
     here = str(Path(__file__).parent)
     code = GRID_PROCESS.format(paths=[here, *sys.path], root=str(tmp_path))
-    grid = subprocess.Popen([sys.executable, "-c", code])
+    # a session of its own: a signal reaches the grid process only, as a scheduler's would
+    grid = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
     try:
         pid_files = [tmp_path / "seed1.pid", tmp_path / "seed2.pid"]
         deadline = time.monotonic() + 60
@@ -157,3 +158,6 @@ def test_local_workers_end_with_the_grid_process(tmp_path: Path, sig: str) -> No
     finally:
         if grid.poll() is None:
             grid.kill()
+        for f in (tmp_path / "seed1.pid", tmp_path / "seed2.pid"):
+            with contextlib.suppress(OSError, ValueError):
+                os.kill(int(f.read_text()), signal.SIGKILL)

@@ -140,22 +140,33 @@ def _future_outcome(future: Future[Outcome]) -> Outcome:
         return None, f"worker process failed: {err!r}"
 
 
-PARENT_CHECK_SECONDS = 2.0  # how often a local worker checks that the grid process still runs
-
-
-def _exit_with_parent(parent: int) -> None:
-    """A local worker's initializer: end this worker soon after the grid process that started
-    it is gone (``kill``, a scheduler's SIGTERM or SIGKILL), instead of training on, unwatched,
-    in a run directory that the next ``mhch reproduce`` resumes. Its run keeps its last
-    checkpoint (written atomically) and resumes from there."""
+def _exit_with_parent() -> None:
+    """A local worker's initializer: end this worker as soon as the grid process that started it
+    is gone (``kill``, a scheduler's SIGTERM or SIGKILL), instead of training on, unwatched, in a
+    run directory that the next ``mhch reproduce`` resumes. Its run keeps its last checkpoint
+    (written atomically) and resumes from there."""
+    import multiprocessing
     import threading
+    from multiprocessing.connection import wait as wait_for
+
+    parent = multiprocessing.parent_process()
+    if parent is None:  # not a worker process
+        return
 
     def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(PARENT_CHECK_SECONDS)
+        wait_for([parent.sentinel])  # readable once the parent has exited, on every platform
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End the pool's worker processes now (their runs resume from their checkpoints later);
+    ``shutdown(wait=False)`` alone would let the interpreter wait for the runs in flight."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle before 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
 
 
 class LocalExecutor:
@@ -175,7 +186,6 @@ class LocalExecutor:
             max_workers=workers,
             mp_context=get_context("spawn"),
             initializer=_exit_with_parent,
-            initargs=(os.getpid(),),
         )
         try:
             results = _schedule(
@@ -188,8 +198,9 @@ class LocalExecutor:
                 on_update,
             )
         except BaseException:
-            # Ctrl-C: queue nothing more; runs in flight resume from their checkpoints later.
-            pool.shutdown(wait=False, cancel_futures=True)
+            # Ctrl-C (or SIGINT to this process alone): queue nothing more and end the workers;
+            # runs in flight resume from their checkpoints later.
+            _stop_workers(pool)
             raise
         pool.shutdown(wait=True)
         return results
