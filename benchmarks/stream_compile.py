@@ -46,6 +46,11 @@ def _summary(times: list[float]) -> dict[str, float]:
     return {f"p{q}": round(float(np.percentile(ms, q)), 3) for q in (50, 90, 99)}
 
 
+def _first_line(exc: Exception) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -58,13 +63,16 @@ def main() -> None:
     parser.add_argument("--compile-conversations", type=int, default=4, help="untimed, to compile on")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    if args.compile_conversations < 1:
+        parser.error("--compile-conversations must be >= 1")
     torch.set_num_threads(args.threads)
-    args.cold_kernels = False
     model, dialogues = _fresh_model(args)
     _warm_kernels(model, dialogues)
     picked = dialogues[: args.conversations]
     # the cached history's length is a dynamic dimension; every step length recompiles otherwise
-    torch._dynamo.config.recompile_limit = 64
+    # (recompile_limit is the newer name of cache_size_limit)
+    config = torch._dynamo.config
+    setattr(config, "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit", 64)
     compiled = torch.compile(model.stream_step, dynamic=True)
     report: dict = {"model": args.model, "params": json.loads(args.params), "torch": torch.__version__}
     error = None
@@ -74,7 +82,7 @@ def main() -> None:
             for dialogue in dialogues[-args.compile_conversations :]:  # compile on other conversations
                 _stream(model, compiled, dialogue, None)
         except Exception as exc:  # noqa: BLE001 - any compiler failure: report it, time eager only
-            error = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            error = _first_line(exc)
         report["compile_s"] = round(time.perf_counter() - start, 1)
         sides = {"eager": model.stream_step} if error else {"eager": model.stream_step, "compiled": compiled}
         times: dict[str, list[float]] = {name: [] for name in sides}
@@ -82,10 +90,14 @@ def main() -> None:
         for r in range(args.rounds):
             for i, dialogue in enumerate(picked):
                 order = list(sides) if (i + r) % 2 == 0 else list(reversed(sides))
-                probs = {name: _stream(model, sides[name], dialogue, times[name]) for name in order}
+                try:
+                    probs = {name: _stream(model, sides[name], dialogue, times[name]) for name in order}
+                except Exception as exc:  # noqa: BLE001 - a recompile failing mid-series
+                    error, sides = _first_line(exc), {"eager": model.stream_step}
+                    continue
                 if "compiled" in probs:
                     worst = max(worst, float((probs["compiled"] - probs["eager"]).abs().max()))
-    report.update({name: _summary(t) for name, t in times.items()})
+    report.update({name: _summary(t) for name, t in times.items() if t})
     report["steps_each"] = len(times["eager"])
     report["max_abs_diff_compiled_vs_eager"] = worst
     report["compile_error"] = error

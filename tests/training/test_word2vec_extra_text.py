@@ -1,6 +1,7 @@
 """RunConfig.word2vec_extra_text: an unlabelled dataset in the run's word ids adds its utterances
 to word2vec's corpus, and nothing else: the training part still decides the vectors together with
-it, validation and test never do, and the table keeps the run's own size."""
+it, the text of validation and test never does, and the table keeps the run's own size. (Which
+of the extension's words carry which id is the extension's derivation: docs/data.md §10.)"""
 
 from __future__ import annotations
 
@@ -56,6 +57,8 @@ def test_extra_text_joins_the_corpus_but_validation_and_test_never_do(tmp_path: 
     assert record["extra_text"] == {"data": "more", "fingerprint": "f" * 64, "dialogues": 40,
                                     "utterances": sum(len(d) for d in extra_dialogues)}  # fmt: skip
     assert record["corpus_vocab_size"] == rows + 2 and record["vocab_size"] == rows
+    inside = ExtraText("more", make_dialogues(40, seed=5), "f" * 64, rows)  # no id past the table
+    assert split_vectors(base, SMALL, inside)[1]["corpus_vocab_size"] == rows
     assert record["trained_rows"] + record["zero_rows"] == rows
     assert record["dialogues"] == len(base.split.train)
 
@@ -81,6 +84,16 @@ def test_it_needs_a_word2vec_mode_and_a_dataset_that_extends_the_run(corpus: Pat
                        word_vectors="word2vec", word2vec_extra_text="makeup2")  # fmt: skip
     with pytest.raises(ValueError, match="word2vec_extra_text 'makeup2' is not a dataset that extends"):
         resolve_word_vectors(config, prepare_data(config), tmp_path)
+    # on a dataset with its own vectors, the dataset check comes first (its advice would not help)
+    data = prepare_data(config.model_copy(update={"word2vec_extra_text": None}))
+    shipped = np.ones((data.data_info.vocab_size, 8), dtype=np.float32)
+    data = dataclasses.replace(data, data_info=dataclasses.replace(data.data_info, embeddings=shipped))
+    wrong = config.model_copy(update={"word2vec_extra_text": "makeup2"})
+    with pytest.raises(ValueError, match="not a dataset that extends"):
+        resolve_word_vectors(wrong, data, tmp_path)
+    fits = config.model_copy(update={"word2vec_extra_text": "ssa-makeup-train"})
+    with pytest.raises(ValueError, match="ships its own vectors.*word2vec-only"):
+        resolve_word_vectors(fits, data, tmp_path)
 
 
 def test_a_run_trains_on_its_own_table_and_records_the_extra_text(corpus: Path, tmp_path: Path) -> None:

@@ -16,11 +16,13 @@ commands = typer.Typer()  # merged into `mhch embeddings` by mhch.cli.main
 DEFAULT_EPOCHS = Word2VecParams().epochs
 
 
-def default_out_file(data: str, fold: int, n_folds: int, dim: int) -> Path:
-    """Under runs/ (git-ignored): vectors are derived data and never committed."""
+def default_out_file(data: str, fold: int, n_folds: int, dim: int, extra_text: str | None = None) -> Path:
+    """Under runs/ (git-ignored): vectors are derived data and never committed. Vectors with
+    extra text get a name of their own, so they never overwrite the plain ones."""
     from mhch.training.identity import data_slug
 
-    return Path("runs") / "word_vectors" / f"{data_slug(data)}-fold{fold}of{n_folds}-word2vec{dim}.npy"
+    extra = "" if extra_text is None else f"+{data_slug(extra_text)}"
+    return Path("runs") / "word_vectors" / f"{data_slug(data)}-fold{fold}of{n_folds}-word2vec{dim}{extra}.npy"
 
 
 @commands.command("train")
@@ -47,7 +49,7 @@ def train_embeddings(
         None,
         "--out",
         help="Vectors file (.npy; its record goes beside it as .json). "
-        "Default: runs/word_vectors/DATA-foldKofN-word2vecDIM.npy.",
+        "Default: runs/word_vectors/DATA-foldKofN-word2vecDIM[+EXTRA].npy.",
     ),
 ) -> None:
     """Train word2vec (CBOW) on the token ids of a fold's training part, never its validation or
@@ -60,7 +62,7 @@ def train_embeddings(
     started = time.perf_counter()
     try:
         params = Word2VecParams(dim=dim, epochs=epochs, seed=seed)
-        path = out if out is not None else default_out_file(data, fold, n_folds, dim)
+        path = out if out is not None else default_out_file(data, fold, n_folds, dim, extra_text)
         check_out_file(path, "--out")
         if path.suffix != ".npy":
             raise ValueError(f"--out {path}: give a .npy file name (the record goes beside it as .json)")

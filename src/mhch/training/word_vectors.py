@@ -127,9 +127,10 @@ def split_vectors(
                 "trained_rows": trained,
                 "zero_rows": rows - trained,
                 "matrix_sha256": matrix_fingerprint(matrix),
-                "corpus_vocab_size": vocab,
             }
         )
+    if extra is not None:  # the corpus's id range; its distinct_ids count ids past the table too
+        record["corpus_vocab_size"] = vocab
     record.update(
         {
             "data": data.dataset_name,
@@ -179,7 +180,9 @@ def resolve_word_vectors(
     meta: dict[str, Any] = {"option": option, "file": None, "record": None}
     if dim is None:
         return data, {**meta, "source": SOURCE_NONE}
-    if option == "word2vec" and shipped is not None and config.word2vec_extra_text is not None:
+    # checked first: whether the extra text fits this dataset at all
+    extra = load_extra_text(config.word2vec_extra_text, data, config.data_dir)
+    if option == "word2vec" and shipped is not None and extra is not None:
         raise ValueError(
             f"word2vec_extra_text={config.word2vec_extra_text!r}: {data.dataset_name!r} ships its own "
             "vectors, which word_vectors 'word2vec' uses, so no word2vec is trained; use 'word2vec-only'"
@@ -187,7 +190,6 @@ def resolve_word_vectors(
     if option == "dataset" or (option == "word2vec" and shipped is not None):
         return data, {**meta, "source": SOURCE_DATASET if shipped is not None else SOURCE_RANDOM}
     params = Word2VecParams(dim=dim)
-    extra = load_extra_text(config.word2vec_extra_text, data, config.data_dir)
     path = run_dir / WORD_VECTORS
     stored = _stored_vectors(path, data, params, extra)
     if stored is None:
