@@ -5,6 +5,11 @@ of every setting against a reference model on the same dataset:
 
     python benchmarks/summarise_runs.py docs/results/cem-dami-remedies --reference dami-cem-backbone
 
+``--reference-setting DATA VECTORS`` tests every setting instead against the same model and
+parameters at that data and vectors label (each issue-15 step against the rows without extra data):
+
+    python benchmarks/summarise_runs.py docs/results/ssa-makeup2 --reference-setting makeup2 word2vec
+
 ``--paper 1`` (or 3) prints instead the paper's Table 1 (or 3) layout for one dataset: our mean ± sd
 beside the paper's number for every model, whether the run was causal or faithful, each model's rank
 by F1 on both sides, and Spearman's and Kendall's rank correlations over the models both have:
@@ -113,32 +118,58 @@ def table(groups: dict[Key, dict[tuple[int, int], dict]]) -> list[str]:
     return lines
 
 
-def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
-    lines = [
-        "| data | vectors | model | params | metric | "
-        f"mean diff vs {reference} | paired p (pairs) | Welch p |",
+TESTED = ("f1", "gt_1", "ic", "auc")
+
+
+def _test_rows(key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict]) -> list[str]:
+    """One row per metric: mean difference, paired (by fold and seed) and Welch p of runs against ref."""
+    data, vectors, model, params = key
+    shared = sorted(set(runs) & set(ref))
+    lines = []
+    for metric in TESTED:
+        a = [runs[k][metric] for k in shared]
+        b = [ref[k][metric] for k in shared]
+        diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
+        paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
+        welch = stats.ttest_ind(
+            [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
+        ).pvalue
+        lines.append(
+            f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
+            f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
+        )
+    return lines
+
+
+def _test_header(against: str) -> list[str]:
+    return [
+        f"| data | vectors | model | params | metric | mean diff vs {against} | paired p (pairs) | Welch p |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for (data, vectors, model, params), runs in sorted(groups.items()):
+
+
+def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
+    """Every setting against the reference model on the same data and vectors."""
+    lines = _test_header(reference)
+    for key, runs in sorted(groups.items()):
+        data, vectors, model, _ = key
         if model == reference:
             continue
         refs = [r for (d, v, m, _), r in groups.items() if (d, v, m) == (data, vectors, reference)]
-        if len(refs) != 1 or len(runs) < 2 or len(refs[0]) < 2:
-            continue
-        ref = refs[0]
-        shared = sorted(set(runs) & set(ref))
-        for metric in ("f1", "gt_1", "ic", "auc"):
-            a = [runs[k][metric] for k in shared]
-            b = [ref[k][metric] for k in shared]
-            diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
-            paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
-            welch = stats.ttest_ind(
-                [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
-            ).pvalue
-            lines.append(
-                f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
-                f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
-            )
+        if len(refs) == 1 and len(runs) >= 2 and len(refs[0]) >= 2:
+            lines += _test_rows(key, runs, refs[0])
+    return lines
+
+
+def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vectors: str) -> list[str]:
+    """Every setting against the same model and parameters on the reference data and vectors
+    (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data)."""
+    lines = _test_header(f"the same model on {data} / {vectors}")
+    for key, runs in sorted(groups.items()):
+        d, v, model, params = key
+        ref = groups.get((data, vectors, model, params))
+        if (d, v) != (data, vectors) and ref is not None and len(runs) >= 2 and len(ref) >= 2:
+            lines += _test_rows(key, runs, ref)
     return lines
 
 
@@ -202,6 +233,12 @@ def main() -> None:
     )
     parser.add_argument("outs", nargs="+", help="directories holding runs/<run>/{config,metrics}.json")
     parser.add_argument("--reference", help="model name to test every other setting against")
+    parser.add_argument(
+        "--reference-setting",
+        nargs=2,
+        metavar=("DATA", "VECTORS"),
+        help="test every setting against the same model and params with this data and vectors label",
+    )
     parser.add_argument("--paper", type=int, choices=(1, 3), help="print the paper's Table 1 or 3 layout")
     parser.add_argument("--data", help="the dataset of the --paper table (default: the table's first)")
     args = parser.parse_args()
@@ -214,6 +251,9 @@ def main() -> None:
     if args.reference:
         print()
         print("\n".join(tests(groups, args.reference)))
+    if args.reference_setting:
+        print()
+        print("\n".join(setting_tests(groups, *args.reference_setting)))
 
 
 if __name__ == "__main__":

@@ -67,3 +67,38 @@ def test_a_rerun_at_another_learning_rate_is_its_own_row(summarise: ModuleType, 
     lines = summarise.paper_table(summarise.load([str(tmp_path)]), 3, "makeup2")
     rows = [line.split(" | ") for line in lines[2:] if line.startswith("| LSTMLCA")]
     assert sorted((r[1], r[6]) for r in rows) == [("-", "0.0 ± 0.0"), ("lr=0.0015", "51.0 ± 1.4")]
+
+
+def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """--reference-setting: issue 15's rows (extra text, extra dialogues, silver labels) each
+    against the same model and params on the plain data, paired by fold and seed."""
+    import json
+
+    steps = {  # (extra text, extra dialogues, labels) -> F1 per seed
+        (None, None, None): (0.40, 0.42, 0.44),
+        ("ssa-makeup-train", None, None): (0.45, 0.48, 0.49),
+        ("ssa-makeup-train", "ssa-makeup-train", "silver"): (0.50, 0.52, 0.56),
+    }
+    for (text, extra, labels), f1s in steps.items():
+        for seed, f1 in enumerate(f1s):
+            tag = {"t": int(text is not None), "x": int(extra is not None)}
+            run = write_run(
+                tmp_path, "rssn", "makeup2", seed, {"f1": f1}, params=tag, word_vectors="word2vec"
+            )
+            config = json.loads((run / "config.json").read_text())
+            config |= {"model_params": {"sentiment_loss_weight": 0.3}, "word2vec_extra_text": text,
+                       "extra_train": extra, "extra_train_labels": labels}  # fmt: skip
+            (run / "config.json").write_text(json.dumps(config))
+    groups = summarise.load([str(tmp_path)])
+    assert {(d, v) for d, v, _, _ in groups} == {
+        ("makeup2", "word2vec"),
+        ("makeup2", "word2vec+ssa-makeup-train text"),
+        ("makeup2+ssa-makeup-train (silver)", "word2vec+ssa-makeup-train text"),
+    }
+    lines = summarise.setting_tests(groups, "makeup2", "word2vec")
+    f1_rows = {row.split(" | ")[0].strip("| "): row.split(" | ") for row in lines[2:] if " | f1 | " in row}
+    assert set(f1_rows) == {"makeup2", "makeup2+ssa-makeup-train (silver)"}  # the reference is not tested
+    assert f1_rows["makeup2"][5] == "+5.3" and f1_rows["makeup2+ssa-makeup-train (silver)"][5] == "+10.7"
+    assert f1_rows["makeup2"][6].endswith("(3)")  # paired over the three seeds
