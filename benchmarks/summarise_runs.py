@@ -85,13 +85,16 @@ def _causality(meta: dict) -> str:
     return "?" if causal is None else ("causal" if causal else "faithful")
 
 
-def load(outs: list[str]) -> dict[Key, dict[tuple[int, int], dict]]:
+def load(outs: list[str], folds: set[int] | None = None) -> dict[Key, dict[tuple[int, int], dict]]:
+    """The complete runs under each OUT/runs/ (of ``folds`` only, if given), grouped by setting."""
     groups: dict[Key, dict[tuple[int, int], dict]] = defaultdict(dict)
     for out in outs:
         for run in sorted((Path(out) / "runs").iterdir()):
             if not (run / "metrics.json").exists():
                 continue
             config = json.loads((run / "config.json").read_text())
+            if folds is not None and config["fold"] not in folds:
+                continue
             metrics = json.loads((run / "metrics.json").read_text())
             meta_path = run / "meta.json"
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
@@ -239,10 +242,11 @@ def main() -> None:
         metavar=("DATA", "VECTORS"),
         help="test every setting against the same model and params with this data and vectors label",
     )
+    parser.add_argument("--folds", help="only these folds, e.g. 0 or 0,1 (default: every fold)")
     parser.add_argument("--paper", type=int, choices=(1, 3), help="print the paper's Table 1 or 3 layout")
     parser.add_argument("--data", help="the dataset of the --paper table (default: the table's first)")
     args = parser.parse_args()
-    groups = load(args.outs)
+    groups = load(args.outs, None if args.folds is None else {int(f) for f in args.folds.split(",")})
     if args.paper:
         paper = {1: TABLE1, 3: TABLE3}[args.paper]
         print("\n".join(paper_table(groups, args.paper, args.data or paper.datasets[0])))

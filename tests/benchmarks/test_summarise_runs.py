@@ -102,3 +102,5 @@ def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
     assert set(f1_rows) == {"makeup2", "makeup2+ssa-makeup-train (silver)"}  # the reference is not tested
     assert f1_rows["makeup2"][5] == "+5.3" and f1_rows["makeup2+ssa-makeup-train (silver)"][5] == "+10.7"
     assert f1_rows["makeup2"][6].endswith("(3)")  # paired over the three seeds
+    assert summarise.load([str(tmp_path)], folds={1}) == {}  # --folds 1: these runs are fold 0
+    assert len(summarise.load([str(tmp_path)], folds={0})) == 3
