@@ -96,6 +96,9 @@ def load_extra_text(name: str | None, data: PreparedData, data_dir: str | None) 
     it) with no dialogue equal to a validation or test one of the split; None for no name."""
     if name is None:
         return None
+    added = data.extra
+    if added is not None and added.name == name:  # loaded and checked already as extra_train
+        return ExtraText(name, added.dialogues, added.fingerprint, added.vocab_size)
     extension = load_extension("word2vec_extra_text", name, data.dataset_name, data.split, data_dir)
     return ExtraText(name, extension.all_dialogues(), extension.fingerprint, int(extension.vocab_size))
 
