@@ -62,11 +62,14 @@ def data_label(config: dict) -> str:
 
 def vectors_label(config: dict, meta: dict) -> str:
     """The config's word_vectors option, or where the table started where that says more (meta.json:
-    random, word2vec), and the extra text word2vec read."""
+    random, word2vec), word2vec's epochs where they are not gensim's default, and the extra text
+    word2vec read."""
     option = config.get("word_vectors", "dataset")
     source = (meta.get("word_vectors") or {}).get("source")
     # a model without a table keeps the option, so it is compared with the models beside it
     vectors = source if source in ("random", "word2vec") else option
+    if config.get("word2vec_epochs") is not None and vectors != "random":
+        vectors += f" {config['word2vec_epochs']} ep"
     text = config.get("word2vec_extra_text")
     return f"{vectors}+{text} text" if text else vectors
 

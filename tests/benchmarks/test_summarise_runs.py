@@ -104,3 +104,12 @@ def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
     assert f1_rows["makeup2"][6].endswith("(3)")  # paired over the three seeds
     assert summarise.load([str(tmp_path)], folds={1}) == {}  # --folds 1: these runs are fold 0
     assert len(summarise.load([str(tmp_path)], folds={0})) == 3
+
+
+def test_the_vectors_column_names_word2vec_epochs_that_are_not_the_default(summarise: ModuleType) -> None:
+    meta = {"word_vectors": {"source": "word2vec"}}
+    assert summarise.vectors_label({"word_vectors": "word2vec"}, meta) == "word2vec"
+    config = {"word_vectors": "word2vec", "word2vec_epochs": 50}
+    assert summarise.vectors_label(config, meta) == "word2vec 50 ep"
+    # a model without a table (logreg) keeps the label of the models beside it
+    assert summarise.vectors_label(config, {"word_vectors": {"source": "none"}}) == "word2vec 50 ep"

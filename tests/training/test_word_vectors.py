@@ -176,3 +176,33 @@ def test_a_model_without_an_embedding_table_uses_no_vectors(tmp_path: Path) -> N
     meta = json.loads((tmp_path / "logreg" / "meta.json").read_text())
     assert meta["word_vectors"]["source"] == "none"
     assert not list((tmp_path / "logreg").glob("word_vectors*"))
+
+
+def test_word2vec_epochs_train_the_vectors_longer_and_are_recorded(tmp_path: Path) -> None:
+    data = _write(make_dialogues(60, seed=0), tmp_path / "tiny.jsonl")
+    prepared = prepare_split(data, None, 0, 5)
+    longer = _config(data, word_vectors="word2vec", word2vec_epochs=12)
+    assert run_id(longer) != run_id(_config(data, word_vectors="word2vec"))  # its own run directory
+    (tmp_path / "w2v12").mkdir()
+    _, meta = resolve_word_vectors(longer, prepared, tmp_path / "w2v12")
+    expected, _ = split_vectors(prepared, Word2VecParams(dim=8, epochs=12))
+    matrix, _ = load_vectors(tmp_path / "w2v12" / "word_vectors.npy")
+    assert matrix.tobytes() == expected.tobytes()
+    assert meta["record"]["params"]["epochs"] == 12
+    # vectors of a 5-epoch attempt are refused on resume, naming what differs
+    (tmp_path / "w2v5").mkdir()
+    resolve_word_vectors(_config(data, word_vectors="word2vec"), prepared, tmp_path / "w2v5")
+    with pytest.raises(RunDirError, match="params"):
+        resolve_word_vectors(longer, prepared, tmp_path / "w2v5")
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"word2vec_epochs": 0, "word_vectors": "word2vec"}, "word2vec_epochs must be >= 1"),
+        ({"word2vec_epochs": 20}, "needs word_vectors 'word2vec' or 'word2vec-only'"),
+    ],
+)
+def test_word2vec_epochs_are_checked(fields: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        RunConfig(model="dami", data="makeup2", **fields)

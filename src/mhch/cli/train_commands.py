@@ -197,6 +197,12 @@ def train(
         help="Add this dataset's utterances to word2vec's corpus only, with --word-vectors word2vec "
         "(ssa-makeup-train for makeup2; never trained on, validated or tested).",
     ),
+    word2vec_epochs: int | None = typer.Option(
+        None,
+        "--word2vec-epochs",
+        help="word2vec passes over its corpus, with --word-vectors word2vec (default: gensim's 5; "
+        "small corpora want more, docs/data.md §10).",
+    ),
     device: str = typer.Option("cpu", "--device", help="torch device."),
     out: Path | None = typer.Option(
         None, "--out", help="Run directory (default runs/MODEL-DATA-foldK-seedS)."
@@ -230,6 +236,7 @@ def train(
             extra_train=extra_train,
             extra_train_labels=extra_train_labels,
             word2vec_extra_text=word2vec_extra_text,
+            word2vec_epochs=word2vec_epochs,
             device=device,
         )
         run_dir = out if out is not None else default_out_dir(model, data, fold, seed)

@@ -70,6 +70,7 @@ OVERRIDABLE = (
     "extra_train",
     "extra_train_labels",
     "word2vec_extra_text",
+    "word2vec_epochs",
 )
 
 

@@ -36,6 +36,7 @@ TRAINING_FIELDS: tuple[str, ...] = (
     "extra_train",
     "extra_train_labels",
     "word2vec_extra_text",
+    "word2vec_epochs",
 )
 
 

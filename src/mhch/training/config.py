@@ -51,11 +51,15 @@ class RunConfig(BaseModel):
     # word_vectors "word2vec" / "word2vec-only"; never the epochs, validation or test), e.g.
     # "ssa-makeup-train": more unlabelled text for the vectors (mhch.training.word_vectors).
     word2vec_extra_text: str | None = None
+    # Passes of word2vec over its corpus (with word_vectors "word2vec" / "word2vec-only"); None =
+    # gensim's 5, which suits large corpora: on a few hundred dialogues most rows stay near their
+    # tiny initial values (docs/data.md §10).
+    word2vec_epochs: int | None = None
     device: str = "cpu"
 
     @model_validator(mode="after")
     def _check_ranges(self) -> RunConfig:
-        for name in ("epochs", "batch_size", "max_steps_per_epoch"):
+        for name in ("epochs", "batch_size", "max_steps_per_epoch", "word2vec_epochs"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
@@ -71,6 +75,11 @@ class RunConfig(BaseModel):
             raise ValueError(
                 f"word2vec_extra_text={self.word2vec_extra_text!r} adds text to word2vec's corpus, so it "
                 "needs word_vectors 'word2vec' or 'word2vec-only' (it is 'dataset')"
+            )
+        if self.word2vec_epochs is not None and self.word_vectors == "dataset":
+            raise ValueError(
+                f"word2vec_epochs={self.word2vec_epochs} sets how word2vec trains, so it needs word_vectors "
+                "'word2vec' or 'word2vec-only' (it is 'dataset')"
             )
         weight = self.handoff_class_weight
         if weight is not None and not (weight > 0 and math.isfinite(weight)):

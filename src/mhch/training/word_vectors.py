@@ -192,7 +192,7 @@ def resolve_word_vectors(
         )
     if option == "dataset" or (option == "word2vec" and shipped is not None):
         return data, {**meta, "source": SOURCE_DATASET if shipped is not None else SOURCE_RANDOM}
-    params = Word2VecParams(dim=dim)
+    params = Word2VecParams(dim=dim, epochs=config.word2vec_epochs or Word2VecParams.epochs)
     path = run_dir / WORD_VECTORS
     stored = _stored_vectors(path, data, params, extra)
     if stored is None:
