@@ -219,3 +219,26 @@ def test_extra_train_is_a_grid_switch_for_one_model() -> None:
     plain = {r.config.model: r for r in expand(parse_grid(GRID, "t.toml"), is_available=everything).runs}
     assert by_model["rssn"].name != plain["rssn"].name  # its own run directory
     assert by_model["dami"].name == plain["dami"].name
+
+
+def _one_run_grid(data: str, model: str, overrides: str) -> str:
+    return f'[grid]\nname = "x"\ndatasets = ["{data}"]\nmodels = ["{model}"]\n\n[overrides]\n{overrides}\n'
+
+
+@pytest.mark.parametrize(
+    ("data", "model", "overrides", "message"),
+    [
+        ("clothing", "rssn", 'extra_train = "ssa-makeup-train"',
+         r"in the word ids of 'makeup2', not of 'clothing'"),
+        ("makeup2", "rssn", 'word_vectors = "word2vec"\nword2vec_extra_text = "makeup2"',
+         r"word2vec_extra_text 'makeup2' is not a dataset that extends another"),
+        ("makeup2", "dami", 'extra_train = "ssa-makeup-train"', r"model 'dami' has no user network"),
+    ],
+)  # fmt: skip
+def test_extra_data_that_cannot_apply_fails_when_the_grid_is_planned(
+    data: str, model: str, overrides: str, message: str
+) -> None:
+    """Checked for every run before any runs: a typo or a wrong dataset does not wait hours for the
+    run that names it."""
+    with pytest.raises(GridError, match=rf"x.toml: run {model} on {data}: .*{message}"):
+        expand(parse_grid(_one_run_grid(data, model, overrides), "x.toml"), is_available=everything)

@@ -299,7 +299,7 @@ def _make_config(
     spec: GridSpec, model: str, data: str, fold: int, seed: int, params: dict[str, Any], data_dir: str | None
 ) -> RunConfig:
     try:
-        return RunConfig(
+        config = RunConfig(
             model=model,
             model_params=canonical_params(model, params),
             data=data,
@@ -311,6 +311,13 @@ def _make_config(
         )
     except ValidationError as err:
         raise GridError(f"{spec.source}: run {model} on {data}: {_describe(err)}") from None
+    from mhch.training.extra_train import check_extra_data  # imports the data layer
+
+    try:  # before anything runs, not at the start of the run that names them
+        check_extra_data(config, data)
+    except ValueError as err:
+        raise GridError(f"{spec.source}: run {model} on {data}: {err}") from None
+    return config
 
 
 def _check_models(spec: GridSpec) -> None:

@@ -67,10 +67,9 @@ def check_extra_train_model(model: str) -> None:
         )
 
 
-def load_extension(option: str, name: str, dataset: str, split: Split, data_dir: str | None) -> Any:
-    """The dataset ``name`` (the run config's ``option`` names it), which must extend ``dataset``
-    (be in its word ids), checked for dialogues equal to one of the split's validation or test
-    ones; the loaded dataset (its ``all_dialogues()``, ``fingerprint`` and ``vocab_size``)."""
+def check_extension_name(option: str, name: str, dataset: str) -> None:
+    """Refuse ``name`` (the run config's ``option`` names it) unless it is a registry dataset that
+    extends ``dataset`` (is in its word ids). Reads no file, so a grid checks it before it runs."""
     spec = DATASETS.get(name)
     if spec is None or spec.extends is None:
         usable = ", ".join(s.name for s in DATASETS.values() if s.extends is not None)
@@ -80,6 +79,24 @@ def load_extension(option: str, name: str, dataset: str, split: Split, data_dir:
             f"{option} {name!r} is in the word ids of {spec.extends!r}, not of {dataset!r}; "
             f"it can only extend runs on {spec.extends!r}"
         )
+
+
+def check_extra_data(config: RunConfig, dataset: str) -> None:
+    """The extra-data options of ``config`` for a run on ``dataset``, checked without reading a file:
+    ``extra_train`` and ``word2vec_extra_text`` name datasets that extend it, and extra training
+    dialogues go to a model that learns from them."""
+    if config.extra_train is not None:
+        check_extension_name("extra_train", config.extra_train, dataset)
+        check_extra_train_model(config.model)
+    if config.word2vec_extra_text is not None:
+        check_extension_name("word2vec_extra_text", config.word2vec_extra_text, dataset)
+
+
+def load_extension(option: str, name: str, dataset: str, split: Split, data_dir: str | None) -> Any:
+    """The dataset ``name`` (the run config's ``option`` names it), which must extend ``dataset``
+    (be in its word ids), checked for dialogues equal to one of the split's validation or test
+    ones; the loaded dataset (its ``all_dialogues()``, ``fingerprint`` and ``vocab_size``)."""
+    check_extension_name(option, name, dataset)
     extension = load_dataset(name, data_dir=data_dir)
     # The derivation drops eval/test duplicates; this guards every fold's validation and test.
     held_out = {content_key(d) for d in (*split.validation, *split.test)}
