@@ -187,7 +187,7 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
     metrics = ("f1", macro, "gt_1", "gt_2", "gt_3")
     paper_keys = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3")
     rows = []
-    for (d, _vectors, model, params), runs in groups.items():
+    for (d, vectors, model, params), runs in groups.items():
         if d.split("+", 1)[0] != data:  # with any extra training dialogues (Table 3's bert-lstm)
             continue
         values = list(runs.values())
@@ -196,7 +196,7 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
         causality = ", ".join(sorted({m["_causality"] for m in values}))
         degenerate = sum(1 for m in values if m.get("degenerate"))
         cells = [_cell([m[k] for m in values]) for k in metrics]
-        rows.append((model, params, causality, len(values), degenerate, ours, paper, cells))
+        rows.append((model, params, causality, len(values), degenerate, ours, paper, cells, d, vectors))
     # ranks by F1 (1 = best), ours over every row, the paper's over the rows it has
     ours_order = sorted(rows, key=lambda r: -r[5][0])
     our_rank = {id(r): i + 1 for i, r in enumerate(ours_order)}
@@ -204,14 +204,14 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
     # the paper ranks models, not our settings of them: a model run in two modes shares its rank
     paper_f1 = {r[0]: r[6][0] for r in with_paper}
     paper_rank = {m: i + 1 for i, m in enumerate(sorted(paper_f1, key=lambda m: -paper_f1[m]))}
-    header = ["model", "params", "mode", "n", "degenerate", "rank (ours / paper)"]
+    header = ["model", "params", "data", "vectors", "mode", "n", "degenerate", "rank (ours / paper)"]
     for label in ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III"):
         header += [label, f"paper {label}"]
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for r in ours_order:
-        model, params, causality, n, degenerate, _ours, paper, cells = r
+        model, params, causality, n, degenerate, _ours, paper, cells, d, vectors = r
         rank = f"{our_rank[id(r)]} / {paper_rank.get(model, '–')}"
-        row = [model_label(model), params, causality, str(n), f"{degenerate}/{n}", rank]
+        row = [model_label(model), params, d, vectors, causality, str(n), f"{degenerate}/{n}", rank]
         for cell, value in zip(cells, paper, strict=True):
             row += [cell, "–" if value is None else f"{value:.1f}"]
         lines.append("| " + " | ".join(row) + " |")

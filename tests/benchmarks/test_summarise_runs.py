@@ -31,10 +31,10 @@ def test_paper_table_ranks_ours_against_the_papers(summarise: ModuleType, tmp_pa
     lines = summarise.paper_table(summarise.load([str(tmp_path)]), 1, "clothing")
     cells = [line.split(" | ") for line in lines[2:] if line.startswith("| ")]
     rows = {row[0].strip("| "): row for row in cells}
-    assert rows["DAMI"][5] == "1 / 1" and rows["HRN"][5] == "3 / 4" and rows["HAN"][5] == "5 / 3"
-    assert rows["LogReg"][5] == "4 / –"  # no paper number: ranked among ours only
-    assert rows["HRN"][6:8] == ["50.0 ± 1.4", "57.3"]
-    assert rows["HRN"][2] == "causal"  # fake_runs marks non-RSSN models causal
+    assert rows["DAMI"][7] == "1 / 1" and rows["HRN"][7] == "3 / 4" and rows["HAN"][7] == "5 / 3"
+    assert rows["LogReg"][7] == "4 / –"  # no paper number: ranked among ours only
+    assert rows["HRN"][8:10] == ["50.0 ± 1.4", "57.3"]
+    assert rows["HRN"][2:5] == ["clothing", "dataset", "causal"]  # fake_runs marks non-RSSN models causal
     # four models with a paper number: one discordant pair (HRN/HAN) of six -> tau = 4/6
     assert "Kendall tau = 0.67" in lines[-1] and "Spearman rho = 0.80" in lines[-1]
 
@@ -66,7 +66,7 @@ def test_a_rerun_at_another_learning_rate_is_its_own_row(summarise: ModuleType, 
         (run / "config.json").write_text(json.dumps(config))
     lines = summarise.paper_table(summarise.load([str(tmp_path)]), 3, "makeup2")
     rows = [line.split(" | ") for line in lines[2:] if line.startswith("| LSTMLCA")]
-    assert sorted((r[1], r[6]) for r in rows) == [("-", "0.0 ± 0.0"), ("lr=0.0015", "51.0 ± 1.4")]
+    assert sorted((r[1], r[8]) for r in rows) == [("-", "0.0 ± 0.0"), ("lr=0.0015", "51.0 ± 1.4")]
 
 
 def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
@@ -113,3 +113,19 @@ def test_the_vectors_column_names_word2vec_epochs_that_are_not_the_default(summa
     assert summarise.vectors_label(config, meta) == "word2vec 50 ep"
     # a model without a table (logreg) keeps the label of the models beside it
     assert summarise.vectors_label(config, {"word_vectors": {"source": "none"}}) == "word2vec 50 ep"
+
+
+def test_the_paper_layout_tells_settings_apart_by_data_and_vectors(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    import json
+
+    for text in (None, "ssa-makeup-train"):
+        for seed in (0, 1):
+            tag = {"t": int(text is not None)}
+            run = write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.4}, params=tag, word_vectors="w2v")
+            config = json.loads((run / "config.json").read_text()) | {"word2vec_extra_text": text}
+            (run / "config.json").write_text(json.dumps(config))
+    lines = summarise.paper_table(summarise.load([str(tmp_path)]), 3, "makeup2")
+    rows = [line.split(" | ") for line in lines[2:] if line.startswith("| RSSN")]
+    assert sorted(r[3] for r in rows) == ["w2v", "w2v+ssa-makeup-train text"]
