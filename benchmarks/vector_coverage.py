@@ -3,6 +3,8 @@
     MHCH_DATA_DIR=../shared/data python benchmarks/vector_coverage.py makeup2 --fold 0 \
         PLAIN.npy [WITH_EXTRA.npy]
 
+``dataset`` in place of a file reads the vectors the dataset ships (clothing's).
+
 For each vectors file (``mhch embeddings train`` writes them): its trained (nonzero) rows, their
 median and 90th-percentile norm, and the share of the fold's validation and test tokens whose id
 has a trained row. Given a second file (say, trained with ``--extra-text``), also the rows that
@@ -28,16 +30,21 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("data")
-    parser.add_argument("vectors", nargs="+", help="one or two .npy files of the fold's table")
+    parser.add_argument(
+        "vectors", nargs="+", help="one or two .npy files of the fold's table, or 'dataset' (shipped ones)"
+    )
     parser.add_argument("--fold", type=int, default=0)
     parser.add_argument("--n-folds", type=int, default=5)
     parser.add_argument("--data-dir")
     args = parser.parse_args()
-    split = prepare_split(args.data, args.data_dir, args.fold, args.n_folds).split
+    prepared = prepare_split(args.data, args.data_dir, args.fold, args.n_folds)
+    split = prepared.split
     parts = {name: _tokens(getattr(split, name)) for name in ("train", "validation", "test")}
     trained = []
     for path in args.vectors[:2]:
-        matrix = np.load(path)
+        matrix = prepared.data_info.embeddings if path == "dataset" else np.load(path)
+        if matrix is None:
+            parser.error(f"{args.data} ships no vectors")
         norms = np.linalg.norm(matrix, axis=1)
         rows = norms > 0
         trained.append(rows)
