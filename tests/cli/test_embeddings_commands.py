@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -75,3 +76,23 @@ def test_extra_text_gives_the_vectors_of_a_run_with_word2vec_extra_text(tmp_path
 
     bad = CliRunner().invoke(app, [*args, "--extra-text", "clothing"])
     assert bad.exit_code != 0 and "not a dataset that extends" in bad.output
+
+
+def test_more_passes_give_the_vectors_of_a_run_with_word2vec_epochs(tiny_jsonl: Path, tmp_path: Path) -> None:
+    """--epochs N writes what a run with word2vec_epochs=N trains; the record has the trained rows'
+    median norm, and a small one gets a note that suggests more passes."""
+    out = tmp_path / "e3.npy"
+    args = ["embeddings", "train", str(tiny_jsonl), "--dim", "8", "--epochs", "3", "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    matrix, record = load_vectors(out)
+    norms = np.linalg.norm(matrix, axis=1)
+    assert record["trained_norm_median"] == pytest.approx(float(np.median(norms[norms > 0])), abs=1e-4)
+    assert ("try more passes, e.g. --epochs 30" in result.output) is (record["trained_norm_median"] < 0.5)
+    config = RunConfig(
+        model="dami", data=str(tiny_jsonl), model_params=TINY_DAMI, epochs=1, batch_size=32,
+        max_steps_per_epoch=1, word_vectors="word2vec", word2vec_epochs=3,
+    )  # fmt: skip
+    train_run(config, tmp_path / "run", progress=False)
+    from_run, _ = load_vectors(tmp_path / "run" / "word_vectors.npy")
+    assert from_run.tobytes() == matrix.tobytes()

@@ -14,6 +14,9 @@ from mhch.text.word2vec import DEFAULT_DIM, DEFAULT_SEED, Word2VecParams
 commands = typer.Typer()  # merged into `mhch embeddings` by mhch.cli.main
 
 DEFAULT_EPOCHS = Word2VecParams().epochs
+# Under this median norm of the trained rows, the command suggests more passes: the model's own
+# random rows have norm ~1.41 (N(0, 0.1²), 200-d), makeup2 fold 0 at gensim's 5 passes 0.19.
+SMALL_NORM = 0.5
 
 
 def default_out_file(data: str, fold: int, n_folds: int, dim: int, extra_text: str | None = None) -> Path:
@@ -80,7 +83,13 @@ def train_embeddings(
         f"{params.epochs} epochs, seed {params.seed}, gensim {record['gensim_version']}: "
         f"{record['dialogues']} training dialogues{extra_note}, {record['sentences']} utterances, "
         f"{record['tokens']} tokens, {record['trained_rows']} of {record['vocab_size']} rows trained "
-        f"(the rest zero) in {record['seconds']:.1f} s"
+        f"(the rest zero, trained-row norm median {record['trained_norm_median']:.3f}) in "
+        f"{record['seconds']:.1f} s"
     )
+    if record["trained_norm_median"] < SMALL_NORM:
+        typer.echo(
+            f"note: most rows moved little from their start (norm ~0.02); for a corpus of this size try "
+            f"more passes, e.g. --epochs {10 * params.epochs} (docs/data.md §10)"
+        )
     typer.echo(f"wrote {path} [{matrix.shape[0]}, {matrix.shape[1]}] float32 and {record_file}")
     typer.echo(f"total {time.perf_counter() - started:.1f} s")
