@@ -8,7 +8,9 @@ of every setting against a reference model on the same dataset:
 ``--reference-setting DATA VECTORS`` tests every setting instead against the same model and
 parameters at that data and vectors label (each issue-15 step against the rows without extra data):
 
-    python benchmarks/summarise_runs.py docs/results/ssa-makeup2 --reference-setting makeup2 word2vec
+    python benchmarks/summarise_runs.py docs/results/ssa-makeup2 --reference-setting makeup2 "word2vec 50 ep"
+
+(quote a label with spaces; the vectors column of the plain table shows each label).
 
 ``--paper 1`` (or 3) prints instead the paper's Table 1 (or 3) layout for one dataset: our mean ± sd
 beside the paper's number for every model, whether the run was causal or faithful, each model's rank
@@ -68,7 +70,7 @@ def vectors_label(config: dict, meta: dict) -> str:
     source = (meta.get("word_vectors") or {}).get("source")
     # a model without a table keeps the option, so it is compared with the models beside it
     vectors = source if source in ("random", "word2vec") else option
-    if config.get("word2vec_epochs") is not None and vectors != "random":
+    if config.get("word2vec_epochs") is not None and source in ("word2vec", "none"):  # none: logreg
         vectors += f" {config['word2vec_epochs']} ep"
     text = config.get("word2vec_extra_text")
     return f"{vectors}+{text} text" if text else vectors
@@ -216,9 +218,10 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
             row += [cell, "–" if value is None else f"{value:.1f}"]
         lines.append("| " + " | ".join(row) + " |")
     # one row per model for the correlation (a model run in two settings would count twice)
-    per_model = {
-        r[0]: r for r in with_paper if r[1] == "-" or r[0] not in {q[0] for q in with_paper if q[1] == "-"}
-    }
+    # (default params first, then the plain data: a model run with extra data keeps its plain row)
+    per_model: dict[str, tuple] = {}
+    for r in sorted(with_paper, key=lambda r: (r[1] != "-", r[8] != data)):
+        per_model.setdefault(r[0], r)
     if len(per_model) >= 3:
         ours_f1 = [r[5][0] for r in per_model.values()]
         paper_f1 = [r[6][0] for r in per_model.values()]

@@ -38,3 +38,13 @@ def test_committed_run_directories_hold_only_the_small_files() -> None:
             extra = {p.name for p in run.iterdir()} - SMALL_FILES
             where = run.relative_to(ROOT)
             assert not extra, f"{where} holds {sorted(extra)}: commit only {sorted(SMALL_FILES)}"
+
+
+@pytest.mark.parametrize("grid", sorted(RESULTS.glob("grid-*.toml")), ids=lambda p: p.name)
+def test_every_committed_grid_file_plans(grid: Path) -> None:
+    """The grids docs/results.md tells readers to run parse and expand (data presence aside), so a
+    typo in one fails here rather than at `mhch reproduce`."""
+    from mhch.experiments.grid import expand, load_grid
+
+    runs = expand(load_grid(grid), is_available=lambda _name: True).runs
+    assert runs, f"{grid.name} plans no run"

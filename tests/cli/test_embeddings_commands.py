@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from mhch.cli import embeddings_commands
 from mhch.cli.main import app
 from mhch.text.word2vec import Word2VecParams, load_vectors
 from mhch.training.config import RunConfig
@@ -48,8 +49,8 @@ def test_the_default_file_goes_under_runs(
     monkeypatch.chdir(tmp_path)
     result = CliRunner().invoke(app, ["embeddings", "train", str(tiny_jsonl), "--dim", "4", "--epochs", "1"])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4.npy").is_file()
-    assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4.json").is_file()
+    assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4-e1.npy").is_file()
+    assert (tmp_path / "runs" / "word_vectors" / "tiny-fold0of5-word2vec4-e1.json").is_file()
 
 
 def test_extra_text_gives_the_vectors_of_a_run_with_word2vec_extra_text(tmp_path: Path) -> None:
@@ -78,17 +79,23 @@ def test_extra_text_gives_the_vectors_of_a_run_with_word2vec_extra_text(tmp_path
     assert bad.exit_code != 0 and "not a dataset that extends" in bad.output
 
 
-def test_more_passes_give_the_vectors_of_a_run_with_word2vec_epochs(tiny_jsonl: Path, tmp_path: Path) -> None:
+def test_more_passes_give_the_vectors_of_a_run_with_word2vec_epochs(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """--epochs N writes what a run with word2vec_epochs=N trains; the record has the trained rows'
     median norm, and a small one gets a note that suggests more passes."""
     out = tmp_path / "e3.npy"
-    args = ["embeddings", "train", str(tiny_jsonl), "--dim", "8", "--epochs", "3", "--out", str(out)]
-    result = CliRunner().invoke(app, args)
+    args = ["embeddings", "train", str(tiny_jsonl), "--dim", "8", "--epochs", "3"]
+    result = CliRunner().invoke(app, [*args, "--out", str(out)])
     assert result.exit_code == 0, result.output
     matrix, record = load_vectors(out)
     norms = np.linalg.norm(matrix, axis=1)
     assert record["trained_norm_median"] == pytest.approx(float(np.median(norms[norms > 0])), abs=1e-4)
-    assert ("try more passes, e.g. --epochs 30" in result.output) is (record["trained_norm_median"] < 0.5)
+    norm = record["trained_norm_median"]
+    for share, hinted in ((norm / (0.1 * 8**0.5)) * 2, True), ((norm / (0.1 * 8**0.5)) / 2, False):
+        monkeypatch.setattr(embeddings_commands, "SMALL_NORM_SHARE", share)
+        again = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "again.npy")])
+        assert ("try more passes, e.g. --epochs 30" in again.output) is hinted, again.output
     config = RunConfig(
         model="dami", data=str(tiny_jsonl), model_params=TINY_DAMI, epochs=1, batch_size=32,
         max_steps_per_epoch=1, word_vectors="word2vec", word2vec_epochs=3,

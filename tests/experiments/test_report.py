@@ -142,6 +142,15 @@ def test_settings_table_flags_a_reduced_epoch_budget(tmp_path: Path) -> None:
     assert rssn[10] == "–"
     cem = _cells(_row(settings, "CEM-RSSN(full)", "Makeup2"))
     assert cem[4] == "80" and cem[10] == "pre_epochs=10"
+    assert rssn[11] == cem[11] == "–"  # dataset vectors, no extra data: nothing to say
+
+
+def test_settings_table_names_the_vectors_and_extra_data(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    write_run(out, "rssn", "makeup2", 0, {"f1": 0.2}, word_vectors="word2vec")
+    report = build_report(out).path.read_text(encoding="utf-8")
+    settings = report.split("## Training settings", 1)[1].split("## All runs", 1)[0]
+    assert _cells(_row(settings, "RSSN", "Makeup2"))[11] == 'word_vectors="word2vec"'
 
 
 def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:

@@ -74,3 +74,21 @@ def test_word_vectors_at_its_default_changes_no_run_name_or_setting() -> None:
     assert setting_id(saved) == DEFAULT_SETTING
     del saved["word_vectors"]  # a config.json written before the field existed
     assert setting_id(saved) == DEFAULT_SETTING
+
+
+def test_word2vec_epochs_at_gensims_default_name_the_default_run() -> None:
+    w2v = RunConfig(model="rssn", data="makeup2", word_vectors="word2vec")
+    assert run_id(w2v.model_copy(update={"word2vec_epochs": None})) == run_id(w2v)
+    # an explicit 5 trains the same vectors: the same run and setting
+    explicit = RunConfig(model="rssn", data="makeup2", word_vectors="word2vec", word2vec_epochs=5)
+    assert explicit.word2vec_epochs is None and run_id(explicit) == run_id(w2v)
+    longer = RunConfig(model="rssn", data="makeup2", word_vectors="word2vec", word2vec_epochs=50)
+    assert run_id(longer) != run_id(w2v)
+    assert setting_id(longer.resolved().model_dump(mode="json")) != setting_id(
+        w2v.resolved().model_dump(mode="json")
+    )
+    saved = w2v.resolved().model_dump(mode="json")
+    expected = setting_id(saved)
+    for added in ("word2vec_epochs", "word2vec_extra_text"):  # written before the fields existed
+        del saved[added]
+    assert setting_id(saved) == expected

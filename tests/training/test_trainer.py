@@ -198,8 +198,8 @@ def test_the_model_fits_its_statistics_on_the_training_part_only(
 
 
 def test_a_run_saved_before_a_new_config_field_still_resumes(tiny_jsonl: Path, tmp_path: Path) -> None:
-    """A config.json written before handoff_class_weight and word_vectors existed lacks the
-    keys; that is their defaults (None, "dataset"), not a different config."""
+    """A config.json written before handoff_class_weight, word_vectors and the word2vec options
+    existed lacks the keys; that is their defaults (None, "dataset", None), not a different config."""
     from mhch.training.checkpoint import load_checkpoint, save_checkpoint
 
     config = _config(tiny_jsonl, epochs=2)
@@ -207,11 +207,11 @@ def test_a_run_saved_before_a_new_config_field_still_resumes(tiny_jsonl: Path, t
     reference = train_run(config, run_dir, progress=False)
     (run_dir / "metrics.json").unlink()  # stopped before its test pass
     saved = json.loads((run_dir / "config.json").read_text())
-    for added in ("handoff_class_weight", "word_vectors"):
+    for added in ("handoff_class_weight", "word_vectors", "word2vec_extra_text", "word2vec_epochs"):
         del saved[added]
     (run_dir / "config.json").write_text(json.dumps(saved))
     state = load_checkpoint(run_dir / "checkpoint.pt")
-    for added in ("handoff_class_weight", "word_vectors"):
+    for added in ("handoff_class_weight", "word_vectors", "word2vec_extra_text", "word2vec_epochs"):
         del state["config"][added]
     save_checkpoint(run_dir / "checkpoint.pt", state)
     assert train_run(config, run_dir, progress=False) == reference

@@ -109,6 +109,9 @@ def test_a_run_trains_on_its_own_table_and_records_the_extra_text(corpus: Path, 
     record = meta["record"]
     assert record["extra_text"]["data"] == "ssa-makeup-train" and record["extra_text"]["dialogues"] == 30
     assert record["corpus_vocab_size"] > data.data_info.vocab_size  # the SSA-only words were context
+    norms = np.linalg.norm(table, axis=1)  # the record describes the table, not the wider corpus
+    assert record["trained_rows"] == int(np.count_nonzero(norms))
+    assert record["trained_norm_median"] == pytest.approx(float(np.median(norms[norms > 0])), abs=1e-4)
     stored, saved = load_vectors(run_dir / "word_vectors.npy")
     assert stored.tobytes() == table.tobytes() and saved["extra_text"] == record["extra_text"]
 

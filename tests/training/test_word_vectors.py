@@ -160,6 +160,11 @@ def test_shipped_vectors_win_unless_word2vec_only(tmp_path: Path) -> None:
     with_vectors = dataclasses.replace(
         prepared, data_info=dataclasses.replace(prepared.data_info, embeddings=shipped)
     )
+    # word2vec settings where no word2vec is trained are refused, not ignored
+    with pytest.raises(ValueError, match="word2vec_epochs=50: .* ships its own vectors.*'word2vec-only'"):
+        resolve_word_vectors(
+            _config(data, word_vectors="word2vec", word2vec_epochs=50), with_vectors, tmp_path
+        )
     for option, source in (("dataset", "dataset"), ("word2vec", "dataset"), ("word2vec-only", "word2vec")):
         run_dir = tmp_path / option
         run_dir.mkdir()

@@ -14,18 +14,22 @@ from mhch.text.word2vec import DEFAULT_DIM, DEFAULT_SEED, Word2VecParams
 commands = typer.Typer()  # merged into `mhch embeddings` by mhch.cli.main
 
 DEFAULT_EPOCHS = Word2VecParams().epochs
-# Under this median norm of the trained rows, the command suggests more passes: the model's own
-# random rows have norm ~1.41 (N(0, 0.1²), 200-d), makeup2 fold 0 at gensim's 5 passes 0.19.
-SMALL_NORM = 0.5
+# Under this share of the model's random-row norm (N(0, 0.1²): 0.1·√dim, 1.41 at 200-d) as the
+# trained rows' median norm, the command suggests more passes (makeup2 fold 0 at gensim's 5: 0.19).
+SMALL_NORM_SHARE = 0.35
 
 
-def default_out_file(data: str, fold: int, n_folds: int, dim: int, extra_text: str | None = None) -> Path:
+def default_out_file(
+    data: str, fold: int, n_folds: int, dim: int, extra_text: str | None = None, epochs: int = DEFAULT_EPOCHS
+) -> Path:
     """Under runs/ (git-ignored): vectors are derived data and never committed. Vectors with
-    extra text get a name of their own, so they never overwrite the plain ones."""
+    extra text or other passes get a name of their own, so they never overwrite the plain ones."""
     from mhch.training.identity import data_slug
 
     extra = "" if extra_text is None else f"+{data_slug(extra_text)}"
-    return Path("runs") / "word_vectors" / f"{data_slug(data)}-fold{fold}of{n_folds}-word2vec{dim}{extra}.npy"
+    passes = "" if epochs == DEFAULT_EPOCHS else f"-e{epochs}"
+    name = f"{data_slug(data)}-fold{fold}of{n_folds}-word2vec{dim}{passes}{extra}.npy"
+    return Path("runs") / "word_vectors" / name
 
 
 @commands.command("train")
@@ -65,7 +69,7 @@ def train_embeddings(
     started = time.perf_counter()
     try:
         params = Word2VecParams(dim=dim, epochs=epochs, seed=seed)
-        path = out if out is not None else default_out_file(data, fold, n_folds, dim, extra_text)
+        path = out if out is not None else default_out_file(data, fold, n_folds, dim, extra_text, epochs)
         check_out_file(path, "--out")
         if path.suffix != ".npy":
             raise ValueError(f"--out {path}: give a .npy file name (the record goes beside it as .json)")
@@ -86,10 +90,12 @@ def train_embeddings(
         f"(the rest zero, trained-row norm median {record['trained_norm_median']:.3f}) in "
         f"{record['seconds']:.1f} s"
     )
-    if record["trained_norm_median"] < SMALL_NORM:
+    random_norm = 0.1 * params.dim**0.5
+    if 0 < record["trained_norm_median"] < SMALL_NORM_SHARE * random_norm:
         typer.echo(
-            f"note: most rows moved little from their start (norm ~0.02); for a corpus of this size try "
-            f"more passes, e.g. --epochs {10 * params.epochs} (docs/data.md §10)"
+            f"note: most rows moved little from their start (median norm {record['trained_norm_median']:.3f} "
+            f"against {random_norm:.2f} for the model's random rows); for a corpus of this size try more "
+            f"passes, e.g. --epochs {10 * params.epochs} (docs/data.md §10)"
         )
     typer.echo(f"wrote {path} [{matrix.shape[0]}, {matrix.shape[1]}] float32 and {record_file}")
     typer.echo(f"total {time.perf_counter() - started:.1f} s")

@@ -194,13 +194,13 @@ def train(
     word2vec_extra_text: str | None = typer.Option(
         None,
         "--word2vec-extra-text",
-        help="Add this dataset's utterances to word2vec's corpus only, with --word-vectors word2vec "
+        help="Add this dataset's utterances to word2vec's corpus only, with --word-vectors word2vec[-only] "
         "(ssa-makeup-train for makeup2; never trained on, validated or tested).",
     ),
     word2vec_epochs: int | None = typer.Option(
         None,
         "--word2vec-epochs",
-        help="word2vec passes over its corpus, with --word-vectors word2vec (default: gensim's 5; "
+        help="word2vec passes over its corpus, with --word-vectors word2vec[-only] (default: gensim's 5; "
         "small corpora want more, docs/data.md §10).",
     ),
     device: str = typer.Option("cpu", "--device", help="torch device."),

@@ -22,8 +22,9 @@ from mhch.training.identity import SWEPT_PARAMS, setting_id
 from mhch.training.rundir import CONFIG, META, METRICS
 
 RUNS_DIR = "runs"
-# The training fields a like-for-like pair must share; the settings table shows them (model_params
-# get a column of their own). Fields that change what a run trains on belong here too.
+# The training fields a like-for-like pair must share; the settings table shows them (the first six
+# in columns, the rest when set, model_params in a column of their own). Fields that change what a
+# run trains on belong here too.
 TRAINING_FIELDS: tuple[str, ...] = (
     "epochs",
     "batch_size",

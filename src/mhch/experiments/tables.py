@@ -326,7 +326,7 @@ def _documented_epochs(model: str) -> int | None:
 def settings_table(groups: Sequence[Group]) -> list[str]:
     """One row per (model, dataset, setting): what the runs were trained with."""
     header = ["Model", "Data", "Setting", "n", "Epochs", "Batch", "LR", "L2", "Steps/epoch", "Threshold"]
-    header.append("Model params (non-default; eta_c per run)")
+    header += ["Model params (non-default; eta_c per run)", "Vectors, extra data, loss weight (non-default)"]
     rows = []
     rank = model_rank(groups)
     for g in sorted(groups, key=lambda g: (g.data, rank[g.model], g.setting)):
@@ -349,9 +349,20 @@ def settings_table(groups: Sequence[Group]) -> list[str]:
                 "all" if t.get("max_steps_per_epoch") is None else str(t["max_steps_per_epoch"]),
                 "–" if t.get("threshold") is None else f"{t['threshold']:g}",
                 params_text(params) or "–",
+                params_text(_data_options(t)) or "–",
             ]
         )
     return markdown_table(header, rows)
+
+
+def _data_options(training: dict) -> dict:
+    """The training fields past the optimiser's that a run sets: which vectors, extra data and
+    handoff class weight (RunConfig's defaults: None, and word_vectors "dataset")."""
+    return {
+        k: training[k]
+        for k in TRAINING_FIELDS[6:]
+        if training.get(k) is not None and not (k == "word_vectors" and training[k] == "dataset")
+    }
 
 
 def runs_table(records: Sequence[RunRecord]) -> list[str]:

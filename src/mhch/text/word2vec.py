@@ -155,7 +155,7 @@ def train_word2vec(
     zeroed = [i for i in params.zero_ids if 0 <= i < vocab_size]
     matrix[zeroed] = 0.0
     trained = set(rows.tolist()) - set(zeroed)
-    norms = np.linalg.norm(matrix[sorted(trained)], axis=1) if trained else np.zeros(1)
+    norms = np.linalg.norm(matrix[sorted(trained)], axis=1)
     record = {
         "method": "word2vec",
         "gensim_version": gensim_version,
@@ -168,7 +168,7 @@ def train_word2vec(
         "zero_rows": vocab_size - len(trained),
         # how far training moved the rows: gensim starts them at norm ~0.02 (200-d); too few passes
         # over a small corpus leave most near that (docs/data.md §10)
-        "trained_norm_median": round(float(np.median(norms)), 4),
+        "trained_norm_median": round(float(np.median(norms)), 4) if trained else 0.0,
         "input_sha256": ids_fingerprint(checked),
         "matrix_sha256": matrix_fingerprint(matrix),
     }

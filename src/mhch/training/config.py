@@ -9,9 +9,10 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mhch.catalog import TrainingDefaults, get_spec
+from mhch.text.word2vec import Word2VecParams
 
 
 class RunConfig(BaseModel):
@@ -56,6 +57,12 @@ class RunConfig(BaseModel):
     # tiny initial values (docs/data.md §10).
     word2vec_epochs: int | None = None
     device: str = "cpu"
+
+    @field_validator("word2vec_epochs")
+    @classmethod
+    def _default_passes_are_the_default(cls, value: int | None) -> int | None:
+        # an explicit 5 trains the default vectors, so it names the default run and setting
+        return None if value == Word2VecParams.epochs else value
 
     @model_validator(mode="after")
     def _check_ranges(self) -> RunConfig:

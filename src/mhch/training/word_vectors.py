@@ -123,12 +123,14 @@ def split_vectors(
     matrix, record = train_word2vec(_corpus(data, extra), vocab, params)
     if vocab > rows:
         matrix = np.ascontiguousarray(matrix[:rows])
-        trained = int(np.count_nonzero(np.any(matrix != 0.0, axis=1)))
+        norms = np.linalg.norm(matrix, axis=1)
+        trained = int(np.count_nonzero(norms))
         record.update(
             {
                 "vocab_size": rows,
                 "trained_rows": trained,
                 "zero_rows": rows - trained,
+                "trained_norm_median": round(float(np.median(norms[norms > 0])), 4) if trained else 0.0,
                 "matrix_sha256": matrix_fingerprint(matrix),
             }
         )
@@ -185,11 +187,13 @@ def resolve_word_vectors(
         return data, {**meta, "source": SOURCE_NONE}
     # checked first: whether the extra text fits this dataset at all
     extra = load_extra_text(config.word2vec_extra_text, data, config.data_dir)
-    if option == "word2vec" and shipped is not None and extra is not None:
-        raise ValueError(
-            f"word2vec_extra_text={config.word2vec_extra_text!r}: {data.dataset_name!r} ships its own "
-            "vectors, which word_vectors 'word2vec' uses, so no word2vec is trained; use 'word2vec-only'"
-        )
+    if option == "word2vec" and shipped is not None:
+        for name in ("word2vec_extra_text", "word2vec_epochs"):
+            if getattr(config, name) is not None:
+                raise ValueError(
+                    f"{name}={getattr(config, name)!r}: {data.dataset_name!r} ships its own vectors, which "
+                    "word_vectors 'word2vec' uses, so no word2vec is trained; use 'word2vec-only'"
+                )
     if option == "dataset" or (option == "word2vec" and shipped is not None):
         return data, {**meta, "source": SOURCE_DATASET if shipped is not None else SOURCE_RANDOM}
     params = Word2VecParams(dim=dim, epochs=config.word2vec_epochs or Word2VecParams.epochs)
