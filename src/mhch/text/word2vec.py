@@ -102,6 +102,19 @@ def matrix_fingerprint(matrix: np.ndarray) -> str:
     return digest.hexdigest()
 
 
+def row_summary(matrix: np.ndarray) -> dict[str, Any]:
+    """Trained (nonzero) and zero rows of a vectors matrix, and how far training moved the trained
+    ones: gensim starts them at norm ~0.02 (200-d), and too few passes over a small corpus leave
+    most near that (docs/data.md §10)."""
+    norms = np.linalg.norm(matrix, axis=1)
+    trained = norms[norms > 0]
+    return {
+        "trained_rows": int(trained.size),
+        "zero_rows": int(norms.size - trained.size),
+        "trained_norm_median": round(float(np.median(trained)), 4) if trained.size else 0.0,
+    }
+
+
 def _checked_sequences(sequences: Iterable[Sequence[int]], vocab_size: int) -> list[list[int]]:
     checked: list[list[int]] = []
     for n, seq in enumerate(sequences):
@@ -154,8 +167,6 @@ def train_word2vec(
     matrix[rows] = model.wv.vectors.astype(np.float32, copy=False)
     zeroed = [i for i in params.zero_ids if 0 <= i < vocab_size]
     matrix[zeroed] = 0.0
-    trained = set(rows.tolist()) - set(zeroed)
-    norms = np.linalg.norm(matrix[sorted(trained)], axis=1)
     record = {
         "method": "word2vec",
         "gensim_version": gensim_version,
@@ -164,11 +175,7 @@ def train_word2vec(
         "sentences": len(sentences),
         "tokens": n_tokens,
         "distinct_ids": len({i for s in checked for i in s}),
-        "trained_rows": len(trained),
-        "zero_rows": vocab_size - len(trained),
-        # how far training moved the rows: gensim starts them at norm ~0.02 (200-d); too few passes
-        # over a small corpus leave most near that (docs/data.md §10)
-        "trained_norm_median": round(float(np.median(norms)), 4) if trained else 0.0,
+        **row_summary(matrix),
         "input_sha256": ids_fingerprint(checked),
         "matrix_sha256": matrix_fingerprint(matrix),
     }

@@ -35,6 +35,7 @@ from mhch.text.word2vec import (
     ids_fingerprint,
     load_vectors,
     matrix_fingerprint,
+    row_summary,
     save_vectors,
     train_word2vec,
 )
@@ -123,17 +124,8 @@ def split_vectors(
     matrix, record = train_word2vec(_corpus(data, extra), vocab, params)
     if vocab > rows:
         matrix = np.ascontiguousarray(matrix[:rows])
-        norms = np.linalg.norm(matrix, axis=1)
-        trained = int(np.count_nonzero(norms))
-        record.update(
-            {
-                "vocab_size": rows,
-                "trained_rows": trained,
-                "zero_rows": rows - trained,
-                "trained_norm_median": round(float(np.median(norms[norms > 0])), 4) if trained else 0.0,
-                "matrix_sha256": matrix_fingerprint(matrix),
-            }
-        )
+        summary = row_summary(matrix)
+        record.update({"vocab_size": rows, **summary, "matrix_sha256": matrix_fingerprint(matrix)})
     if extra is not None:  # the corpus's id range; its distinct_ids count ids past the table too
         record["corpus_vocab_size"] = vocab
     record.update(
