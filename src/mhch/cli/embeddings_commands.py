@@ -14,7 +14,7 @@ from mhch.text.word2vec import DEFAULT_DIM, DEFAULT_SEED, Word2VecParams
 commands = typer.Typer()  # merged into `mhch embeddings` by mhch.cli.main
 
 DEFAULT_EPOCHS = Word2VecParams().epochs
-# Under this share of the model's random-row norm (N(0, 0.1²): 0.1·√dim, 1.41 at 200-d) as the
+# Under this share of the model's random-row norm (EMBEDDING_STD·√dim, 1.41 at 200-d) as the
 # trained rows' median norm, the command suggests more passes (makeup2 fold 0 at gensim's 5: 0.19).
 SMALL_NORM_SHARE = 0.35
 
@@ -90,7 +90,9 @@ def train_embeddings(
         f"(the rest zero, trained-row norm median {record['trained_norm_median']:.3f}) in "
         f"{record['seconds']:.1f} s"
     )
-    random_norm = 0.1 * params.dim**0.5
+    from mhch.models.layers import EMBEDDING_STD  # the model's random rows, N(0, std²)
+
+    random_norm = EMBEDDING_STD * params.dim**0.5
     if 0 < record["trained_norm_median"] < SMALL_NORM_SHARE * random_norm:
         typer.echo(
             f"note: most rows moved little from their start (median norm {record['trained_norm_median']:.3f} "
