@@ -1,4 +1,4 @@
-"""The dry run's cost model: a masked-LM model's pretraining phase is counted."""
+"""The dry run's cost model: a masked-LM model's pretraining phase and a run's own word2vec are counted."""
 
 from __future__ import annotations
 
@@ -84,3 +84,32 @@ def test_complete_runs_in_the_output_directory_set_the_cost_of_their_setting(
     # a setting no run has measured falls back as before
     logreg = GridRun(name="d", config=RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))
     assert estimate_grid([logreg], 1, calibrated=False, measured=measured).source.startswith("table")
+
+
+def test_a_run_training_its_own_word2vec_pays_for_its_passes(tiny_jsonl: Path) -> None:
+    from mhch.experiments.estimate import WORD2VEC_TOKENS_PER_SECOND, UnitCost, split_sizes
+    from mhch.training.word_vectors import plan_word_vectors
+
+    base = RunConfig(model="rssn", data=str(tiny_jsonl), epochs=1, batch_size=4)
+    sizes = {
+        name: split_sizes(base.model_copy(update=update))
+        for name, update in {
+            "random": {},
+            "w2v": {"word_vectors": "word2vec"},
+            "w2v12": {"word_vectors": "word2vec", "word2vec_epochs": 12},
+            "logreg": {"model": "logreg", "word_vectors": "word2vec"},
+        }.items()
+    }
+    config = base.model_copy(update={"word_vectors": "word2vec"}).resolved()
+    data = prepare_data(config)
+    tokens = plan_word_vectors(config, data).corpus_tokens(data)
+    assert tokens == sum(len(u.token_ids or []) for d in data.split.train for u in d.utterances) > 0
+    assert sizes["random"].word2vec_token_passes == sizes["logreg"].word2vec_token_passes == 0
+    assert (sizes["w2v"].word2vec_token_passes, sizes["w2v12"].word2vec_token_passes) == (
+        5 * tokens,
+        12 * tokens,
+    )
+    cost = UnitCost(0.0, 0.0)
+    _, _, plain = run_seconds(base, cost, sizes["random"])
+    _, _, longer = run_seconds(base, cost, sizes["w2v12"])
+    assert longer - plain == pytest.approx(12 * tokens / WORD2VEC_TOKENS_PER_SECOND)

@@ -3,7 +3,9 @@
 A run costs epochs x (training steps x seconds per step + validation dialogues x seconds per
 evaluated dialogue) + test dialogues x seconds per evaluated dialogue + a fixed start-up
 (process, imports, data), plus, for a masked-LM model (BERT rows), its pretraining phase:
-passes x MLM steps per pass x seconds per MLM step (calibrated only). Steps per epoch come
+passes x MLM steps per pass x seconds per MLM step (calibrated only), and, for a run that
+trains its own word2vec vectors, word2vec passes x corpus tokens / :data:`WORD2VEC_TOKENS_PER_SECOND`.
+Steps per epoch come
 from the run's real split: ceil(train / batch size), capped by max_steps_per_epoch. The two
 per-unit costs come from one of:
 
@@ -31,11 +33,15 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mhch.data.schema import Dialogue
 from mhch.experiments.grid import GridRun
 from mhch.experiments.progress import format_duration
 from mhch.training.config import RunConfig
+
+if TYPE_CHECKING:
+    from mhch.training.data import PreparedData
 
 # Seconds per training step at the default dims, per model family, and the batch size they were
 # measured at (cost is taken as proportional to the batch size): CPU seconds of a fold-0 epoch
@@ -49,6 +55,10 @@ STEP_SECONDS: dict[str, tuple[float, int]] = {
 EVAL_FRACTION = 0.25  # evaluating a dialogue costs about this share of training on it (no backward)
 STARTUP_SECONDS = 4.0  # per run: data preparation, model construction, worker start-up
 CALIBRATION_STEPS = 2  # timed steps after one warm-up step
+# gensim word2vec (one worker, 200 dims) in token-passes per second: the runs' own records
+# (meta.json word_vectors.record.seconds) on Makeup2 fold 0 with 2 grid workers busy gave
+# 0.57-0.76 million (91k tokens x 50 passes in 6.2 s; 630k x 5 in 5.1-6.6 s)
+WORD2VEC_TOKENS_PER_SECOND = 600_000.0
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,7 @@ class SplitSizes:
     train: int
     validation: int
     test: int
+    word2vec_token_passes: int = 0  # tokens word2vec reads x its passes; 0 when a run trains none
 
 
 @dataclass
@@ -231,8 +242,7 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     finally:
         torch.set_num_threads(threads)
     step = sum(times) / len(times) if times else 0.0
-    sizes = SplitSizes(len(data.training_dialogues), len(data.split.validation), len(data.split.test))
-    return UnitCost(step, eval_seconds, *pretraining), sizes
+    return UnitCost(step, eval_seconds, *pretraining), _sizes(config, data)
 
 
 def _calibrate_pretraining(
@@ -274,9 +284,21 @@ def _calibrate_pretraining(
 def split_sizes(config: RunConfig) -> SplitSizes:
     from mhch.training.data import prepare_data
 
-    data = prepare_data(config)
+    return _sizes(config, prepare_data(config))
+
+
+def _sizes(config: RunConfig, data: PreparedData) -> SplitSizes:
+    from mhch.training.word_vectors import plan_word_vectors
+
+    plan = plan_word_vectors(config, data)
+    passes = plan.params.epochs if plan.params is not None else 0
     split = data.split
-    return SplitSizes(len(data.training_dialogues), len(split.validation), len(split.test))
+    return SplitSizes(
+        len(data.training_dialogues),
+        len(split.validation),
+        len(split.test),
+        passes * plan.corpus_tokens(data),
+    )
 
 
 def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[int, int, float]:
@@ -288,7 +310,7 @@ def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[i
         steps = min(steps, config.max_steps_per_epoch)
     per_epoch = steps * cost.step_seconds + sizes.validation * cost.eval_dialogue_seconds
     seconds = epochs * per_epoch + sizes.test * cost.eval_dialogue_seconds + STARTUP_SECONDS
-    seconds += cost.pretraining_seconds
+    seconds += cost.pretraining_seconds + sizes.word2vec_token_passes / WORD2VEC_TOKENS_PER_SECOND
     return epochs, steps, seconds
 
 
@@ -311,13 +333,23 @@ def estimate_grid(
     """Cost of ``runs`` (pass only the runs still to do) on ``jobs`` workers; ``measured``
     (:func:`measured_costs`) wins over calibration and the table where it has the setting."""
     costs: dict[str, UnitCost] = {}
-    sizes: dict[tuple[str, int, int, str | None], SplitSizes] = {}
+    sizes: dict[tuple[object, ...], SplitSizes] = {}
     notes: list[str] = []
+    word2vec_noted: set[tuple[object, ...]] = set()
     out: list[RunEstimate] = []
     from_runs = 0
     for run in runs:
         config = run.config.resolved()
-        size_key = (config.data, config.fold, config.n_folds, config.extra_train)
+        size_key = (
+            config.data,
+            config.fold,
+            config.n_folds,
+            config.extra_train,
+            config.model,
+            config.word_vectors,
+            config.word2vec_extra_text,
+            config.word2vec_epochs,
+        )
         key = _cost_key(config)
         hit = None if measured is None or key in costs else measured.lookup(config)
         if hit is not None:
@@ -354,6 +386,13 @@ def estimate_grid(
                 )
         if size_key not in sizes:
             sizes[size_key] = split_sizes(config)
+        token_passes = sizes[size_key].word2vec_token_passes
+        if size_key not in word2vec_noted and token_passes:
+            word2vec_noted.add(size_key)
+            notes.append(
+                f"{config.model} on {config.data}: trains its own word2vec ({token_passes:,} token-passes), "
+                f"about {format_duration(token_passes / WORD2VEC_TOKENS_PER_SECOND)} per run"
+            )
         epochs, steps, seconds = run_seconds(config, costs[key], sizes[size_key])
         out.append(RunEstimate(run=run, epochs=epochs, steps_per_epoch=steps, seconds=seconds))
     source = (

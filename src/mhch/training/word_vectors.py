@@ -166,17 +166,28 @@ def _stored_vectors(
     return matrix, record
 
 
-def resolve_word_vectors(
-    config: RunConfig, data: PreparedData, run_dir: Path
-) -> tuple[PreparedData, dict[str, Any]]:
-    """``data`` with the vectors the run's table starts from, and meta.json's record of them.
-    word2vec vectors are trained once per run directory and read back on resume."""
+@dataclasses.dataclass(frozen=True)
+class VectorsPlan:
+    """Where a run's table starts: ``source`` (one of the SOURCE_* names), and for word2vec its
+    parameters and extra text."""
+
+    source: str
+    params: Word2VecParams | None = None
+    extra: ExtraText | None = None
+
+    def corpus_tokens(self, data: PreparedData) -> int:
+        """Tokens word2vec reads in one pass (0 when no word2vec is trained)."""
+        return 0 if self.params is None else sum(map(len, _corpus(data, self.extra)))
+
+
+def plan_word_vectors(config: RunConfig, data: PreparedData) -> VectorsPlan:
+    """Which vectors a run of ``config`` on ``data`` starts from, without training any; refuses
+    word2vec settings that would have no effect."""
     dim = model_embedding_dim(config.model, config.model_params)
     shipped = data.data_info.embeddings
     option = config.word_vectors
-    meta: dict[str, Any] = {"option": option, "file": None, "record": None}
     if dim is None:
-        return data, {**meta, "source": SOURCE_NONE}
+        return VectorsPlan(SOURCE_NONE)
     # checked first: whether the extra text fits this dataset at all
     extra = load_extra_text(config.word2vec_extra_text, data, config.data_dir)
     if option == "word2vec" and shipped is not None:
@@ -187,8 +198,21 @@ def resolve_word_vectors(
                     "word_vectors 'word2vec' uses, so no word2vec is trained; use 'word2vec-only'"
                 )
     if option == "dataset" or (option == "word2vec" and shipped is not None):
-        return data, {**meta, "source": SOURCE_DATASET if shipped is not None else SOURCE_RANDOM}
+        return VectorsPlan(SOURCE_DATASET if shipped is not None else SOURCE_RANDOM)
     params = Word2VecParams(dim=dim, epochs=config.word2vec_epochs or Word2VecParams.epochs)
+    return VectorsPlan(SOURCE_WORD2VEC, params, extra)
+
+
+def resolve_word_vectors(
+    config: RunConfig, data: PreparedData, run_dir: Path
+) -> tuple[PreparedData, dict[str, Any]]:
+    """``data`` with the vectors the run's table starts from, and meta.json's record of them.
+    word2vec vectors are trained once per run directory and read back on resume."""
+    plan = plan_word_vectors(config, data)
+    meta: dict[str, Any] = {"option": config.word_vectors, "file": None, "record": None}
+    if plan.params is None:
+        return data, {**meta, "source": plan.source}
+    params, extra = plan.params, plan.extra
     path = run_dir / WORD_VECTORS
     stored = _stored_vectors(path, data, params, extra)
     if stored is None:
