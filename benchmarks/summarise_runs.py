@@ -6,7 +6,9 @@ of every setting against a reference model on the same dataset:
     python benchmarks/summarise_runs.py docs/results/cem-dami-remedies --reference dami-cem-backbone
 
 ``--reference-setting DATA VECTORS`` tests every setting instead against the same model and
-parameters at that data and vectors label (each issue-15 step against the rows without extra data):
+parameters at that data and vectors label (each issue-15 step against the rows without extra data),
+with the paper's number for the model where it has one and the share of the reference's gap to it
+that the step closes (the mean difference over the gap, for F1 and GT-I):
 
     python benchmarks/summarise_runs.py docs/results/ssa-makeup2 --reference-setting makeup2 "word2vec 50 ep"
 
@@ -129,8 +131,12 @@ def table(groups: dict[Key, dict[tuple[int, int], dict]]) -> list[str]:
 TESTED = ("f1", "gt_1", "ic", "auc")
 
 
-def _test_rows(key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict]) -> list[str]:
-    """One row per metric: mean difference, paired (by fold and seed) and Welch p of runs against ref."""
+def _test_rows(
+    key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict], gap: bool = False
+) -> list[str]:
+    """One row per metric: mean difference, paired (by fold and seed) and Welch p of runs against ref;
+    with ``gap``, also the paper's number for the model and the share of ref's gap to it the
+    difference closes (over the shared runs)."""
     data, vectors, model, params = key
     shared = sorted(set(runs) & set(ref))
     lines = []
@@ -142,17 +148,33 @@ def _test_rows(key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int,
         welch = stats.ttest_ind(
             [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
         ).pvalue
-        lines.append(
+        line = (
             f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
             f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
         )
+        if gap:
+            paper = TABLE3.value(model, data.split("+")[0], metric) or TABLE1.value(
+                model, data.split("+")[0], metric
+            )
+            if paper is None or not shared:
+                line += " – | – |"
+            else:
+                to_close = paper - 100 * statistics.mean(b)
+                line += (
+                    f" {paper:.1f} | {100 * diff / to_close:+.0f}% |"
+                    if to_close > 0
+                    else f" {paper:.1f} | – |"
+                )
+        lines.append(line)
     return lines
 
 
-def _test_header(against: str) -> list[str]:
+def _test_header(against: str, gap: bool = False) -> list[str]:
+    extra = " paper | gap to paper closed |" if gap else ""
     return [
-        f"| data | vectors | model | params | metric | mean diff vs {against} | paired p (pairs) | Welch p |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| data | vectors | model | params | metric | mean diff vs {against} | paired p (pairs) | Welch p |"
+        + extra,
+        "|---|---|---|---|---|---|---|---|" + ("---|---|" if gap else ""),
     ]
 
 
@@ -171,13 +193,14 @@ def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> lis
 
 def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vectors: str) -> list[str]:
     """Every setting against the same model and parameters on the reference data and vectors
-    (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data)."""
-    lines = _test_header(f"the same model on {data} / {vectors}")
+    (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data), with
+    the share of the gap to the paper's number each step closes, where the paper has one."""
+    lines = _test_header(f"the same model on {data} / {vectors}", gap=True)
     for key, runs in sorted(groups.items()):
         d, v, model, params = key
         ref = groups.get((data, vectors, model, params))
         if (d, v) != (data, vectors) and ref is not None and len(runs) >= 2 and len(ref) >= 2:
-            lines += _test_rows(key, runs, ref)
+            lines += _test_rows(key, runs, ref, gap=True)
     return lines
 
 

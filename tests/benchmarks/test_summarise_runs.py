@@ -102,6 +102,11 @@ def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
     assert set(f1_rows) == {"makeup2", "makeup2+ssa-makeup-train (silver)"}  # the reference is not tested
     assert f1_rows["makeup2"][5] == "+5.3" and f1_rows["makeup2+ssa-makeup-train (silver)"][5] == "+10.7"
     assert f1_rows["makeup2"][6].endswith("(3)")  # paired over the three seeds
+    # the paper's RSSN F1 on Makeup2 is 63.5: the reference's gap of 21.5 points, closed by 5.3 and 10.7
+    assert f1_rows["makeup2"][8:] == ["63.5", "+25% |"]
+    assert f1_rows["makeup2+ssa-makeup-train (silver)"][8:] == ["63.5", "+50% |"]
+    ic_row = next(row for row in lines if " | ic | " in row)
+    assert ic_row.endswith("| – | – |")  # no paper number for IC
     assert summarise.load([str(tmp_path)], folds={1}) == {}  # --folds 1: these runs are fold 0
     assert len(summarise.load([str(tmp_path)], folds={0})) == 3
 
