@@ -163,7 +163,9 @@ def evaluate(
 
     run = load_run(Path(run_dir))
     cut = run.threshold if threshold is None else threshold
-    dialogues = split_part_for_run(run.config, run.vocab, split, data, data_dir)
+    dialogues = split_part_for_run(
+        run.config, run.vocab, split, data, data_dir, trained_fingerprint=run.meta.get("data_fingerprint")
+    )
     preds = predict(run.model, dialogues, run.truncation)
     result: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
     result["degenerate"] = degenerate(preds, cut)

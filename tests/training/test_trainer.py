@@ -444,3 +444,26 @@ def test_a_selection_metric_the_data_cannot_give_is_refused_before_training(
     with pytest.raises(ValueError, match=refused):
         train_run(config, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "epochs.jsonl").exists()
+
+
+def test_a_finished_run_refuses_data_that_changed_since(tmp_path: Path) -> None:
+    """Training a finished run again on an edited file must not hand back the old metrics, and
+    evaluating it on its "test" part of the edited file (a different split) is refused too."""
+    from mhch import api
+
+    data = tmp_path / "logs.jsonl"
+    write_jsonl(make_dialogues(40, seed=0), data)
+    run_dir = tmp_path / "run"
+    first = train_run(_config(data, epochs=1), run_dir, progress=False)
+    assert train_run(_config(data, epochs=1), run_dir, progress=False) == first  # unchanged: returned as is
+    assert api.evaluate(run_dir)["f1"] == pytest.approx(first["f1"])
+    write_jsonl(make_dialogues(42, seed=0), data)  # two more dialogues
+    with pytest.raises(RunConfigMismatch, match=r"data changed since this run finished.*another --out"):
+        train_run(_config(data, epochs=1), run_dir, progress=False)
+    for part in ("test", "validation"):
+        with pytest.raises(ValueError, match=rf"data changed since the run trained on it.*its {part} part"):
+            api.evaluate(run_dir, split=part)
+    # another file, named explicitly, is the same split protocol on other data: allowed
+    other = tmp_path / "other.jsonl"
+    write_jsonl(make_dialogues(42, seed=0), other)
+    assert "f1" in api.evaluate(run_dir, data=str(other))

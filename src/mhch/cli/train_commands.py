@@ -289,7 +289,14 @@ def evaluate_command(
         cut = loaded.threshold if threshold is None else threshold
         if not 0.0 <= cut <= 1.0:
             raise ValueError(f"--threshold must be in [0, 1], got {cut}")
-        dialogues = split_part_for_run(loaded.config, loaded.vocab, split, data, data_dir)
+        dialogues = split_part_for_run(
+            loaded.config,
+            loaded.vocab,
+            split,
+            data,
+            data_dir,
+            trained_fingerprint=loaded.meta.get("data_fingerprint"),
+        )
         preds = predict(loaded.model, dialogues, loaded.truncation)
         metrics: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
         metrics["degenerate"] = kind = degenerate(preds, cut)

@@ -182,7 +182,13 @@ def calibrate_run(
     from mhch.training.rundir import load_run
 
     run = load_run(Path(run_dir))
-    validation = split_part_for_run(run.config, run.vocab, "validation", data_dir=data_dir)
+    validation = split_part_for_run(
+        run.config,
+        run.vocab,
+        "validation",
+        data_dir=data_dir,
+        trained_fingerprint=run.meta.get("data_fingerprint"),
+    )
     labelled = [d for d in validation if d.has_labels]
     if not labelled:
         raise ValueError(f"{run_dir}: the validation split has no fully labelled dialogue")

@@ -189,9 +189,15 @@ def split_part_for_run(
     part: str = "test",
     data: str | None = None,
     data_dir: str | None = None,
+    *,
+    trained_fingerprint: str | None = None,
 ) -> list[Dialogue]:
     """One part of the split a run was trained with (or of the same split protocol on
-    another dataset ``data``), tokenised with the run's saved vocabulary where needed."""
+    another dataset ``data``), tokenised with the run's saved vocabulary where needed.
+
+    With ``trained_fingerprint`` (the run's meta.json ``data_fingerprint``), the run's own data
+    must still be what it trained on: a changed file splits differently, so its "test" part
+    could hold dialogues the run trained on."""
     from mhch.data.registry import load_dataset
     from mhch.data.splits import make_split
 
@@ -200,6 +206,13 @@ def split_part_for_run(
     dataset = load_dataset(
         data or config.data, data_dir=data_dir if data_dir is not None else config.data_dir
     )
+    own_data = data is None or data == config.data
+    if own_data and trained_fingerprint is not None and dataset.fingerprint != trained_fingerprint:
+        raise ValueError(
+            f"{data or config.data}: the data changed since the run trained on it (fingerprint "
+            f"{trained_fingerprint[:12]} -> {dataset.fingerprint[:12]}), so its {part} part is no longer "
+            "the one held out from training; retrain on the new file, or point --data at the original"
+        )
     split = make_split(dataset, fold=config.fold, n_folds=config.n_folds)
     dialogues = list(getattr(split, part))
     if not dialogues:

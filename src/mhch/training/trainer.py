@@ -163,6 +163,24 @@ def _check_saved_identity(run_dir: Path, config: RunConfig) -> None:
             )
 
 
+def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
+    """A finished run's metrics answer for the data it trained on: if that file changed since,
+    training "again" must not hand back the old metrics as if they were of the new data."""
+    from mhch.data.registry import load_dataset
+
+    meta_path = run_dir / META
+    saved = read_json(meta_path, "run metadata").get("data_fingerprint") if meta_path.exists() else None
+    if saved is None:
+        return
+    current = load_dataset(config.data, data_dir=config.data_dir).fingerprint
+    if current != saved:
+        raise RunConfigMismatch(
+            f"{run_dir}: the data changed since this run finished (fingerprint {saved[:12]} -> "
+            f"{current[:12]}), so its metrics are of the old data; train into another --out directory "
+            "(or delete this run directory) to train on the new data"
+        )
+
+
 def _meta(
     config: RunConfig,
     data: PreparedData,
@@ -659,6 +677,7 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
             check_saved_config(run_dir, config)
             _check_saved_identity(run_dir, config)
             if is_complete(run_dir):
+                _check_finished_data(run_dir, config)
                 return read_json(run_dir / METRICS, "test metrics")
             device = torch.device(config.device)
             with _deterministic(device):
