@@ -120,7 +120,11 @@ def test_validate_lists_every_problem_and_exits_1(tmp_path: Path) -> None:
     assert "2 JSON records, format mhch-jsonl: 2 problem(s)" in result.output
     path.write_text(f"{json.dumps(good)}\n", encoding="utf-8")
     result = runner.invoke(app, ["data", "validate", str(path)])
-    assert result.exit_code == 0 and "1 JSON records, format mhch-jsonl: no problems" in result.output
+    assert (
+        result.exit_code == 0
+        and "1 JSON records, format mhch-jsonl: no problems (1 warning(s))" in result.output
+    )
+    assert f"warning: {path}: none of the 1 labelled utterances is 'transferable'" in result.output
     result = runner.invoke(app, ["data", "validate", str(tmp_path / "nope.jsonl")])
     assert result.exit_code == 2 and "no such file" in result.output
 

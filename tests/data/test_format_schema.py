@@ -160,3 +160,60 @@ def test_the_readme_example_is_a_valid_dialogue_file(tmp_path: Path) -> None:
     assert report.ok and report.dialogues == 2 and report.format == "mhch-jsonl", report.problems
     validator = jsonschema.Draft202012Validator(mhch_schema())
     assert all(validator.is_valid(json.loads(line)) for line in example.splitlines())
+
+
+def _utterance(role: str = "customer", text: str = "hello", label: str | None = "normal") -> dict:
+    return {"role": role, "text": text, "label": label}
+
+
+def test_a_byte_order_mark_and_capitalised_roles_read_as_plain_utf8(tmp_path: Path) -> None:
+    """Spreadsheet and Windows exports: a BOM before line 1 and "Customer" are not errors."""
+    from mhch.data.registry import load_dataset
+
+    path = tmp_path / "export.jsonl"
+    record = {"id": "a", "utterances": [_utterance("Customer"), _utterance("AGENT", label="transferable")]}
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(record).encode() + b"\n")
+    assert validate_file(path).ok
+    (dialogue,) = load_dataset(str(path)).parts["all"]
+    assert [u.role for u in dialogue.utterances] == [Role.CUSTOMER, Role.AGENT]
+
+
+def test_a_csv_file_is_named_as_csv_once_not_as_bad_json_per_row(tmp_path: Path) -> None:
+    from mhch.data.readers import DatasetError
+    from mhch.data.registry import load_dataset
+
+    path = tmp_path / "logs.jsonl"
+    path.write_text("id,role,text\n1,customer,hi\n2,agent,hello\n")
+    report = validate_file(path)
+    assert len(report.problems) == 1 and "looks comma-separated (CSV)" in report.problems[0]
+    with pytest.raises(DatasetError, match=r"logs.jsonl:1: invalid JSON .*looks comma-separated.*JSON Lines"):
+        load_dataset(str(path))
+    path.write_text("{not json\n")  # broken JSON is not called CSV
+    assert "CSV" not in validate_file(path).problems[0]
+
+
+def test_validate_warns_of_what_reads_but_will_surprise(tmp_path: Path) -> None:
+    path = tmp_path / "logs.jsonl"
+    records = [
+        {"id": "chat-1", "utterances": [_utterance(), _utterance("agent", "  ")]},
+        {"id": "chat-1", "utterances": [_utterance()]},
+        {"id": "chat-2", "utterances": [_utterance()]},
+    ]
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    report = validate_file(path)
+    assert report.ok and len(report.warnings) == 3
+    repeated, empty, labels = report.warnings
+    assert f"'chat-1' at {path}:1, {path}:2" in repeated and "will not join back" in repeated
+    assert empty == f"1 utterance(s) with empty text: {path}:1 utterance 1"
+    assert "none of the 4 labelled utterances is 'transferable'" in labels
+    for r in records:
+        r["id"] += str(records.index(r))
+        for u in r["utterances"]:
+            u.update(label=None, text="hi")
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert validate_file(path).warnings == [
+        "no handoff labels: fine for `mhch predict`, but `mhch train` needs them"
+    ]
+    records[0]["utterances"][0]["label"] = "transferable"
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert validate_file(path).warnings == []

@@ -213,9 +213,13 @@ def validate(
     report = _run(lambda: validate_file(path))
     for problem in report.problems:
         typer.echo(problem)
+    for warning in report.warnings:
+        typer.echo(f"warning: {path}: {warning}", err=True)
     summary = f"{path}: {report.records} JSON records, format {report.format}"
     if report.ok:
-        typer.echo(f"{summary}: no problems")
+        typer.echo(
+            f"{summary}: no problems" + (f" ({len(report.warnings)} warning(s))" if report.warnings else "")
+        )
         return
     typer.echo(f"{summary}: {len(report.problems)} problem(s)", err=True)
     raise typer.Exit(EXIT_VALIDATION_PROBLEMS)

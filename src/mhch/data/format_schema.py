@@ -17,6 +17,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+from mhch.data.readers import DatasetError
 from mhch.data.readers.jsonl import FORMAT_KEY, FORMAT_VERSION
 from mhch.data.readers.raw_json import (
     FORMAT_MHCH,
@@ -25,13 +26,16 @@ from mhch.data.readers.raw_json import (
     RAW_ROLES,
     RAW_SATISFACTION,
     RAW_SENTIMENT,
-    record_problems_any,
+    not_json_hint,
+    parse_record_any,
+    read_dialogue_text,
 )
 from mhch.data.schema import (
     FEATURE_POS,
     FEATURE_RAW_LENGTH,
     FEATURE_SENTIMENT_SCORE,
     FEATURE_TERM_FREQUENCY,
+    Dialogue,
     Handoff,
     Role,
     Satisfaction,
@@ -187,6 +191,12 @@ class ValidationReport:
     records: int = 0
     formats: set[str] = field(default_factory=set)
     problems: list[str] = field(default_factory=list)
+    read: list[tuple[str, Dialogue]] = field(default_factory=list, repr=False)  # (where, dialogue)
+
+    @property
+    def warnings(self) -> list[str]:
+        """What reads but will likely surprise: see :func:`dialogue_warnings`."""
+        return dialogue_warnings(self.read)
 
     @property
     def format(self) -> str:
@@ -200,13 +210,53 @@ class ValidationReport:
         return not self.problems and self.records > 0
 
 
+def _listed(items: list[str], limit: int = 3) -> str:
+    more = f" and {len(items) - limit} more" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
+
+
+def dialogue_warnings(read: list[tuple[str, Dialogue]]) -> list[str]:
+    """Things a file may hold that read fine but that a user should hear of before training or
+    serving: repeated dialogue ids, empty utterances, and handoff labels that cannot train."""
+    warnings = []
+    places: dict[str, list[str]] = {}
+    for where, dialogue in read:
+        places.setdefault(dialogue.id, []).append(where)
+    repeated = {i: w for i, w in places.items() if len(w) > 1}
+    if repeated:
+        first = next(iter(repeated))
+        warnings.append(
+            f"{len(repeated)} dialogue id(s) repeat, e.g. {first!r} at {_listed(repeated[first])}: "
+            "predictions name dialogues by id, so they will not join back to the input"
+        )
+    empty = [
+        f"{where} utterance {i}"
+        for where, dialogue in read
+        for i, u in enumerate(dialogue.utterances)
+        if u.text is not None and not u.text.strip() and not u.token_ids
+    ]
+    if empty:
+        warnings.append(f"{len(empty)} utterance(s) with empty text: {_listed(empty)}")
+    labels = [u.label for _, d in read for u in d.utterances if u.label is not None]
+    if read and not labels:
+        warnings.append("no handoff labels: fine for `mhch predict`, but `mhch train` needs them")
+    elif labels and Handoff.TRANSFERABLE not in labels:
+        warnings.append(
+            f"none of the {len(labels)} labelled utterances is 'transferable': a model trained on this file "
+            "can only learn never to hand off"
+        )
+    return warnings
+
+
 def _check(report: ValidationReport, record: Any, where: str, default_id: str) -> None:
     report.records += 1
-    found, problems = record_problems_any(record, where, default_id)
+    found, dialogue, problems = parse_record_any(record, where, default_id)
     if found is not None:
         report.formats.add(found)
     report.problems.extend(problems)
     report.dialogues += not problems
+    if dialogue is not None and not problems:
+        report.read.append((where.split(" (", 1)[0], dialogue))
 
 
 def validate_file(path: Path | str) -> ValidationReport:
@@ -215,14 +265,11 @@ def validate_file(path: Path | str) -> ValidationReport:
     path = Path(path)
     report = ValidationReport(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        report.problems.append(f"{path}: not UTF-8 text ({err})")
+        text = read_dialogue_text(path)
+    except DatasetError as err:
+        report.problems.append(str(err))
         return report
     stripped = text.lstrip()
-    if not stripped:
-        report.problems.append(f"{path}: file is empty")
-        return report
     if stripped.startswith("["):
         try:
             records = json.loads(text)
@@ -249,7 +296,9 @@ def validate_file(path: Path | str) -> ValidationReport:
         try:  # not JSON Lines after all: maybe one pretty-printed dialogue
             whole = json.loads(text)
         except json.JSONDecodeError:
-            pass
+            if hint := not_json_hint(text):  # a spreadsheet export: say so once, not per row
+                report.problems.append(f"{path}: no line is JSON{hint}")
+                return report
         else:
             _check(report, whole, f"{path}: dialogue 0", f"{path.stem}_0")
             return report

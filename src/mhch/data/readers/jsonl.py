@@ -75,8 +75,8 @@ def dialogue_to_record(d: Dialogue) -> dict:
 
 
 def _role(value: Any, where: str) -> Role:
-    try:
-        return Role(value)
+    try:  # read case-insensitively, as the enums are ("Customer" from a spreadsheet)
+        return Role(value.lower() if isinstance(value, str) else value)
     except ValueError:
         allowed = " or ".join(repr(r.value) for r in Role)
         raise DatasetError(f"{where}: role must be {allowed}, got {value!r}") from None
@@ -171,7 +171,8 @@ def _parse_utterance(u: Any, at: str, problems: _Problems) -> Utterance | None:
     )
 
 
-def _parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
+def parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
+    """(the dialogue, or None if the record has problems; every problem) of one mhch record."""
     problems = _Problems()
     if not isinstance(record, dict):
         return None, [f"{where}: expected a JSON object, got {type(record).__name__}"]
@@ -210,7 +211,7 @@ def _parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
 def record_problems(record: Any, where: str) -> list[str]:
     """Every problem of one mhch record, each message starting with ``where`` and naming the
     field (``[]`` when the record reads)."""
-    return _parse_record(record, where)[1]
+    return parse_record(record, where)[1]
 
 
 def first_problem_error(problems: list[str], format_name: str) -> DatasetError:
@@ -227,7 +228,7 @@ def first_problem_error(problems: list[str], format_name: str) -> DatasetError:
 def record_to_dialogue(record: Any, where: str) -> Dialogue:
     """Parse one record; ``where`` ("file:line") prefixes every error message. The
     ``"mhch": 1`` marker is optional: a record with ``utterances`` is an mhch record."""
-    dialogue, problems = _parse_record(record, where)
+    dialogue, problems = parse_record(record, where)
     if dialogue is None:
         raise first_problem_error(problems, FORMAT_NAME)
     return dialogue
@@ -257,7 +258,7 @@ def write_jsonl(dialogues: Iterable[Dialogue], path: Path) -> int:
 def iter_jsonl(path: Path) -> Iterator[Dialogue]:
     """Yield the dialogues of an mhch JSONL file one at a time; blank lines are skipped."""
     path = Path(path)
-    with path.open(encoding="utf-8") as f:
+    with path.open(encoding="utf-8-sig") as f:  # -sig: a byte-order mark is no part of line 1
         for number, line in enumerate(f, start=1):
             if not line.strip():
                 continue

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from mhch.data.readers import DatasetError, map_code
-from mhch.data.readers.jsonl import FORMAT_KEY, first_problem_error, record_problems, record_to_dialogue
+from mhch.data.readers.jsonl import FORMAT_KEY, first_problem_error, parse_record, record_to_dialogue
 from mhch.data.schema import Dialogue, Handoff, Role, Satisfaction, Sentiment, Utterance
 
 # docs/design/rssn.md D1: the code tests == "b", the README shows "b2c"/"c2b"; accept both spellings.
@@ -123,14 +123,22 @@ def neither_format_message(record: Any, where: str) -> str:
     )
 
 
-def record_problems_any(record: Any, where: str, default_id: str) -> tuple[str | None, list[str]]:
-    """(format, every problem) of one record of a JSON/JSONL dialogue file."""
+def parse_record_any(
+    record: Any, where: str, default_id: str
+) -> tuple[str | None, Dialogue | None, list[str]]:
+    """(format, the dialogue or None, every problem) of one record of a JSON/JSONL dialogue file."""
     found = record_format(record)
     if found == FORMAT_MHCH:
-        return found, record_problems(record, where)
+        return found, *parse_record(record, where)
     if found == FORMAT_RAW:
-        return found, _raw_record(record, where, default_id)[1]
-    return None, [neither_format_message(record, where)]
+        return found, *_raw_record(record, where, default_id)
+    return None, None, [neither_format_message(record, where)]
+
+
+def record_problems_any(record: Any, where: str, default_id: str) -> tuple[str | None, list[str]]:
+    """(format, every problem) of one record of a JSON/JSONL dialogue file."""
+    found, _, problems = parse_record_any(record, where, default_id)
+    return found, problems
 
 
 def _to_dialogue(record: Any, where: str, default_id: str, seen: set[str]) -> Dialogue:
@@ -160,15 +168,33 @@ def read_json_file(path: Path) -> tuple[list[Dialogue], str]:
     return dialogues, seen.pop() if len(seen) == 1 else "mixed"
 
 
-def _read(path: Path, seen: set[str]) -> list[Dialogue]:
+def read_dialogue_text(path: Path) -> str:
+    """A dialogue file's text: UTF-8, with any byte-order mark (Excel, Windows editors) dropped."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as err:
         raise DatasetError(f"{path}: not UTF-8 text ({err})") from None
+    if not text.strip():
+        raise DatasetError(f"{path}: file is empty")
+    return text
+
+
+def not_json_hint(text: str) -> str:
+    """What to tell a user whose file is not JSON at all (a spreadsheet export, mostly)."""
+    first = text.lstrip().split("\n", 1)[0]
+    if first[:1] not in "{[" and ("," in first or "\t" in first):
+        kind = "tab-separated (TSV)" if "\t" in first else "comma-separated (CSV)"
+        return (
+            f"; the file looks {kind}, but mhch reads JSON Lines (one dialogue object per line) or a JSON "
+            "list: `mhch data schema` shows the format"
+        )
+    return ""
+
+
+def _read(path: Path, seen: set[str]) -> list[Dialogue]:
+    text = read_dialogue_text(path)
     stem = path.stem
     stripped = text.lstrip()
-    if not stripped:
-        raise DatasetError(f"{path}: file is empty")
     if stripped.startswith("["):
         try:
             records = json.loads(text)
@@ -191,7 +217,8 @@ def _read(path: Path, seen: set[str]) -> list[Dialogue]:
                 try:
                     whole = json.loads(text)
                 except json.JSONDecodeError:
-                    raise DatasetError(f"{path}:{number}: invalid JSON ({err.msg})") from None
+                    hint = not_json_hint(text)
+                    raise DatasetError(f"{path}:{number}: invalid JSON ({err.msg}){hint}") from None
                 return [_to_dialogue(whole, f"{path}: dialogue 0", f"{stem}_0", seen)]
             raise DatasetError(f"{path}:{number}: invalid JSON ({err.msg})") from None
         index = len(dialogues)
