@@ -428,3 +428,44 @@ def test_failure11_dropped_conversations_say_what_happened(tiny_run: TinyRun) ->
         # A server restart: the client's expected_index is the only witness.
         r = _post(client, "never", {"role": "customer", "text": "在吗", "expected_index": 5})
         assert r.status_code == 409 and "server restarted" in r.json()["detail"]
+
+
+def test_a_line_of_a_dialogue_file_scores_as_it_stands(
+    service: tuple[httpx.Client, HandoffPredictor], tiny_run: TinyRun
+) -> None:
+    """/score took only role and text, so a record of the user's own dialogue file (id, labels,
+    satisfaction, the format marker) was a 422; its gold labels are ignored, its id echoed."""
+    from mhch.data.readers.jsonl import dialogue_to_record
+    from mhch.data.schema import Dialogue
+
+    client, _ = service
+    raw = tiny_run.raw_split.test[0]
+    record = dialogue_to_record(Dialogue("chat-7", raw.utterances[:4], raw.satisfaction))
+    assert record["utterances"][0]["label"] is not None  # the gold labels travel with it
+    record["utterances"][0]["role"] = record["utterances"][0]["role"].capitalize()  # "Customer"
+    r = client.post("/score", json=record)
+    assert r.status_code == 200, r.text
+    plain = client.post(
+        "/score", json={"utterances": [{"role": u.role.value, "text": u.text} for u in raw.utterances[:4]]}
+    )
+    assert r.json() == {**plain.json(), "id": "chat-7"}
+    assert r.json()["decisions"][0]["role"] == raw.utterances[0].role.value  # answered in lower case
+    record["utterances"][0]["lable"] = "normal"  # a typo is still refused
+    assert client.post("/score", json=record).status_code == 422
+
+
+def test_a_409_says_how_to_get_back_in_step(service: tuple[httpx.Client, HandoffPredictor]) -> None:
+    """The advice was 'send it without expected_index (or with 0) to start again', which is
+    wrong for a conversation the service still holds."""
+    client, _ = service
+    client.delete("/conversations/step")
+    assert _post(client, "step", {"role": "customer", "text": "hi", "expected_index": 0}).status_code == 200
+    retried = _post(client, "step", {"role": "customer", "text": "hi", "expected_index": 0})
+    assert retried.status_code == 409
+    assert "already here (a retried request?)" in retried.json()["detail"]
+    assert "continue at expected_index 1" in retried.json()["detail"]
+    ahead = _post(client, "step", {"role": "customer", "text": "hi", "expected_index": 3})
+    assert ahead.status_code == 409 and "send its utterances from index 1 on" in ahead.json()["detail"]
+    gone = _post(client, "unknown-here", {"role": "customer", "text": "hi", "expected_index": 2})
+    assert "from its first utterance (expected_index 0)" in gone.json()["detail"]
+    client.delete("/conversations/step")

@@ -388,10 +388,10 @@ def create_app(
         for i, utterance in enumerate(body.utterances):
             check_size(utterance, f"utterances.{i}: ")
         decisions = predictor.score_dialogue(
-            [u.model_dump(exclude={"expected_index"}) for u in body.utterances],
+            [u.model_dump(exclude={"expected_index", "label", "sentiment"}) for u in body.utterances],
             budget_seconds=limits.max_prepare_seconds,
         )
-        return ScoreOut(decisions=[_decision(d) for d in decisions])
+        return ScoreOut(id=body.id, decisions=[_decision(d) for d in decisions])
 
     @app.get("/health", response_model=HealthOut)
     async def health() -> HealthOut:  # async: on the event loop, never queued behind model work

@@ -396,10 +396,21 @@ class HandoffPredictor:
                 if conversation is None
                 else "the service holds a different history"
             )
+            if conversation is None:  # the service has nothing: resending from the start works
+                advice = "send the conversation again from its first utterance (expected_index 0)"
+            elif job.expected_index > index:
+                advice = (
+                    f"send its utterances from index {index} on, or DELETE the conversation and send it "
+                    "again from the start"
+                )
+            else:  # the client is behind (a retry that already landed, or another writer)
+                advice = (
+                    f"the utterance at index {job.expected_index} is already here (a retried request?): "
+                    f"GET the conversation, continue at expected_index {index}, or DELETE it to start again"
+                )
             raise ConversationGoneError(
                 f"conversation {cid!r} has {index} utterances here, but this utterance "
-                f"expects index {job.expected_index}: {why}. Nothing was recorded; send the utterance "
-                "without expected_index (or with 0) to start the conversation again"
+                f"expects index {job.expected_index}: {why}. Nothing was recorded; {advice}"
             )
         if index >= self.max_utterances:
             raise ConversationLimitError(

@@ -6,18 +6,25 @@ by the app against its ``ServiceLimits`` and answered with 413, not fixed here.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt, model_validator
+
+
+def _lower(value: Any) -> Any:
+    return value.lower() if isinstance(value, str) else value
+
 
 RoleName = Literal["customer", "agent"]
+# read case-insensitively, as dialogue files are ("Customer"); answered in lower case
+RoleIn = Annotated[RoleName, BeforeValidator(_lower)]
 CONVERSATION_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,128}$"
 
 
 class UtteranceIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    role: RoleName
+    role: RoleIn
     text: str | None = Field(default=None, description="raw text (runs trained on raw text)")
     # StrictInt: JSON true is not id 1, and 3.0 or "3" are not ids either.
     token_ids: list[StrictInt] | None = Field(default=None, description="token ids (runs trained on ids)")
@@ -72,13 +79,26 @@ class DeletedOut(BaseModel):
     deleted: bool
 
 
+class ScoredUtteranceIn(UtteranceIn):
+    """An utterance of /score: also a line of a dialogue file as it stands, gold annotations and all."""
+
+    label: Any = Field(default=None, description="ignored: a dialogue file's gold handoff label")
+    sentiment: Any = Field(default=None, description="ignored: a dialogue file's gold sentiment label")
+
+
 class ScoreIn(BaseModel):
+    """A whole dialogue: a record of an mhch dialogue file (`mhch data schema`) is one as it stands."""
+
     model_config = ConfigDict(extra="forbid")
 
-    utterances: list[UtteranceIn] = Field(min_length=1)
+    utterances: list[ScoredUtteranceIn] = Field(min_length=1)
+    id: str | None = Field(default=None, description="the dialogue's id, echoed in the answer")
+    mhch: Literal[1] | None = Field(default=None, description="ignored: a dialogue file's format marker")
+    satisfaction: Any = Field(default=None, description="ignored: a dialogue file's gold satisfaction label")
 
 
 class ScoreOut(BaseModel):
+    id: str | None = None
     decisions: list[DecisionOut]
 
 
