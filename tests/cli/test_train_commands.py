@@ -242,5 +242,42 @@ def test_a_model_that_never_transfers_is_warned_about(
     good_args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "3",
                  "--batch-size", "8", "--lr", "0.5", "--out", str(good), "--no-progress"]  # fmt: skip
     ok = runner.invoke(app, good_args)
-    assert ok.exit_code == 0 and "warning" not in ok.output
+    assert ok.exit_code == 0 and "degenerate predictions" not in ok.output
+    meta = json.loads((good / "meta.json").read_text())
+    few = meta["split_labels"]["validation"]["transferable"] < 10  # a tiny file's validation part
+    assert ("rest on very few transfers" in ok.output) == few and "cannot learn to hand off" not in ok.output
     assert "warning" not in runner.invoke(app, ["evaluate", str(good)]).output
+
+
+def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Path, tmp_path: Path) -> None:
+    """A file whose labels are all 'normal' trained without a word, and `mhch threshold --target f1`
+    recorded a threshold of F1 0 on it."""
+    records = [json.loads(line) for line in tiny_jsonl.read_text().splitlines()]
+    for record in records:
+        for u in record["utterances"]:
+            if u.get("label") is not None:
+                u["label"] = "normal"
+    data = tmp_path / "normal.jsonl"
+    data.write_text("".join(json.dumps(r) + "\n" for r in records))
+    run_dir = tmp_path / "run"
+    runner = CliRunner()
+    args = [
+        "train",
+        "--model",
+        "logreg",
+        "--data",
+        str(data),
+        "--epochs",
+        "1",
+        "--out",
+        str(run_dir),
+        "--no-progress",
+    ]
+    trained = runner.invoke(app, args)
+    assert trained.exit_code == 0, trained.output
+    labels = json.loads((run_dir / "meta.json").read_text())["split_labels"]
+    assert labels["train"]["labelled"] > 0 and all(part["transferable"] == 0 for part in labels.values())
+    assert "none of the training part's" in trained.output and "cannot learn to hand off" in trained.output
+    chosen = runner.invoke(app, ["threshold", str(run_dir), "--target", "f1"])
+    assert chosen.exit_code == 2 and "no transferable utterance, so f1 cannot tell" in chosen.output
+    assert not (run_dir / "threshold.json").exists()

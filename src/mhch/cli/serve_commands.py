@@ -14,7 +14,7 @@ from rich.console import Console
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
 
-from mhch.cli.output import fail, warn
+from mhch.cli.output import FEW_TRANSFERS, fail, warn
 
 commands = typer.Typer()
 
@@ -168,6 +168,11 @@ def threshold_command(
     except LIBRARY_ERRORS as err:
         raise _fail(err) from None
     m = choice.metrics
+    if choice.n_transferable < FEW_TRANSFERS:
+        warn(
+            f"warning: the validation split has only {choice.n_transferable} transferable utterance(s): a "
+            "threshold chosen on so few moves a lot from one split to another; treat it as rough"
+        )
     if choice.degenerate is not None:
         what = (
             "no validation utterance"

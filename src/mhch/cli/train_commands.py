@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.output import EXIT_INTERRUPTED, fail, warn
+from mhch.cli.output import EXIT_INTERRUPTED, fail, split_label_warnings, warn
 
 commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
 
@@ -248,6 +248,11 @@ def train(
         raise _library_error(err) from None
     _out.print(metrics_table(metrics, f"test metrics — {run_dir}"))
     from mhch.evaluation.evaluate import degenerate_warning
+    from mhch.training.rundir import META, read_json
+
+    meta = read_json(Path(run_dir) / META, "run metadata")
+    for message in split_label_warnings(meta.get("split_labels") or {}):
+        warn(message)
 
     # metrics.json's flags (test and validation, at the run's threshold): a degenerate run's F1 is
     # 0 or its precision the base rate, however good its accuracy looks.

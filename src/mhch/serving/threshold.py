@@ -26,6 +26,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mhch.atomic import write_json_atomic
+from mhch.data.schema import Handoff
 from mhch.training.rundir import THRESHOLD
 
 Target = Literal["f1", "max_ic", "min_recall"]
@@ -192,6 +193,13 @@ def calibrate_run(
     labelled = [d for d in validation if d.has_labels]
     if not labelled:
         raise ValueError(f"{run_dir}: the validation split has no fully labelled dialogue")
+    if target != "max_ic" and not any(
+        u.label == Handoff.TRANSFERABLE for d in labelled for u in d.utterances
+    ):
+        raise ValueError(  # F1 is 0 and recall undefined at every threshold
+            f"{run_dir}: the validation split has no transferable utterance, so {target} cannot tell one "
+            "threshold from another; nothing was recorded (it needs labelled transfers in validation)"
+        )
     preds = predict(run.model, labelled, run.model.truncation)
     choice = choose_threshold(
         [[int(y) for y in p.labels if y is not None] for p in preds],

@@ -37,7 +37,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextC
 from mhch.atomic import append_json_line, remove_stale_temp_files, write_json_atomic, write_lines_atomic
 from mhch.catalog import ModelConfig, build_model
 from mhch.data.batching import Truncation, beyond_limit, iterate_batches
-from mhch.data.schema import Dialogue
+from mhch.data.schema import Dialogue, Handoff
 from mhch.evaluation.evaluate import degenerate, evaluate, metrics_from_predictions, predict
 from mhch.models.base import MHCHModel, is_masked_lm
 from mhch.models.registry import DataInfo, MissingLabelsError
@@ -181,6 +181,12 @@ def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
         )
 
 
+def label_counts(dialogues: Sequence[Dialogue]) -> dict[str, int]:
+    """Labelled and transferable utterances of a split part."""
+    labels = [u.label for d in dialogues for u in d.utterances if u.label is not None]
+    return {"labelled": len(labels), "transferable": sum(label == Handoff.TRANSFERABLE for label in labels)}
+
+
 def _meta(
     config: RunConfig,
     data: PreparedData,
@@ -211,6 +217,10 @@ def _meta(
         "n_folds": getattr(split, "n_folds", config.n_folds),
         "split_description": data.description,
         "split_sizes": {part: len(getattr(split, part)) for part in ("train", "validation", "test")},
+        # what each part can teach and test: a part without a transferable utterance cannot do either
+        "split_labels": {
+            part: label_counts(getattr(split, part)) for part in ("train", "validation", "test")
+        },
         "data_info": data_info_to_dict(data.data_info),
         "word_vectors": word_vectors,  # which vectors the embedding table started from
         "selection_metric": selection_metric,
