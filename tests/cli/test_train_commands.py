@@ -281,3 +281,11 @@ def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Pat
     chosen = runner.invoke(app, ["threshold", str(run_dir), "--target", "f1"])
     assert chosen.exit_code == 2 and "no transferable utterance, so f1 cannot tell" in chosen.output
     assert not (run_dir / "threshold.json").exists()
+
+
+def test_a_malformed_option_pair_names_its_own_option(tiny_jsonl: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    base = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--out", str(tmp_path / "r")]
+    for option in ("--text", "--param"):
+        result = runner.invoke(app, [*base, option, "language"])
+        assert result.exit_code == 2 and f"{option} expects key=value, got 'language'" in result.output

@@ -56,14 +56,14 @@ def _library_error(err: BaseException) -> typer.Exit:
 LIBRARY_ERRORS = (ValueError, KeyError, OSError, FloatingPointError, NotImplementedError)
 
 
-def parse_params(items: list[str] | None) -> dict[str, Any]:
-    """``key=value`` pairs; values are JSON when they parse as JSON, else plain strings."""
+def parse_params(items: list[str] | None, option: str = "--param") -> dict[str, Any]:
+    """``key=value`` pairs of ``option``; values are JSON when they parse as JSON, else plain strings."""
     params: dict[str, Any] = {}
     for item in items or []:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise ValueError(f"--param expects key=value, got {item!r}")
+            raise ValueError(f"{option} expects key=value, got {item!r}")
         try:
             params[key] = json.loads(raw)
         except json.JSONDecodeError:
@@ -231,7 +231,7 @@ def train(
             threshold=threshold,
             handoff_class_weight=handoff_class_weight,
             dami_shuffle_bug=dami_shuffle_bug,
-            text=parse_params(text),
+            text=parse_params(text, "--text"),
             word_vectors=word_vectors,
             extra_train=extra_train,
             extra_train_labels=extra_train_labels,
