@@ -23,6 +23,9 @@ def test_predict_file_writes_one_row_per_utterance(tiny_run: TinyRun, tmp_path: 
     first = lines[0]
     assert first["dialogue_id"] == "zh_1" and first["index"] == 0 and first["role"] == "customer"
     assert first["label"] == "normal"
+    # the join key even where ids repeat: each dialogue's place in the file
+    starts = [r["dialogue_index"] for r in lines if r["index"] == 0]
+    assert starts == list(range(len(starts))) and lines[-1]["dialogue_index"] == len(starts) - 1
     assert first["transfer"] == (first["transfer_probability"] > 0.3)
     assert len(first["user_state"]) == 3
     assert [p.name for p in out.parent.iterdir()] == ["rows.jsonl"]

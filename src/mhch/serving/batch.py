@@ -163,12 +163,19 @@ def prediction_rows(
     decisions: Sequence[list[UtteranceDecision]],
     threshold: float,
     reason: str | None = None,
+    *,
+    with_index: bool = False,
 ) -> Iterator[dict[str, Any]]:
     """One row per input utterance in the predictions schema (docs/serving.md); those past a
-    non-causal model's cut are unscored, with ``reason`` (:func:`unscored_reason`) saying why."""
-    for dialogue, scored_part in zip(dialogues, decisions, strict=True):
+    non-causal model's cut are unscored, with ``reason`` (:func:`unscored_reason`) saying why.
+    ``with_index`` adds ``dialogue_index``, the dialogue's place in the input: in a flat file of
+    rows it is the join key even where ids repeat."""
+    for number, (dialogue, scored_part) in enumerate(zip(dialogues, decisions, strict=True)):
         for i, utterance in enumerate(dialogue.utterances):
-            row: dict[str, Any] = {"dialogue_id": dialogue.id, "scored": i < len(scored_part)}
+            row: dict[str, Any] = {"dialogue_id": dialogue.id}
+            if with_index:
+                row["dialogue_index"] = number
+            row["scored"] = i < len(scored_part)
             if i < len(scored_part):
                 row.update(scored_part[i].to_dict(), reason=None)
             else:
@@ -250,7 +257,7 @@ def predict_file(
     rows = scored = 0
     # Streamed row by row into the temp file: a large input never needs its output in memory.
     with atomic_path(out_path) as tmp, open(tmp, "w", encoding="utf-8") as handle:
-        for row in prediction_rows(dialogues, decisions, threshold, reason):
+        for row in prediction_rows(dialogues, decisions, threshold, reason, with_index=True):
             handle.write(json.dumps(row, ensure_ascii=False) + "\n")
             rows += 1
             scored += row["scored"]
