@@ -228,3 +228,17 @@ def test_threshold_command_warns_when_even_its_choice_is_degenerate(
     result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "f1"])
     assert result.exit_code == 0, result.output
     assert "marks no validation utterance transferable (never_transfers)" in result.output
+
+
+def test_a_port_in_use_is_refused_before_serving_is_announced(dami_causal_dir: Path) -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = runner.invoke(app, ["serve", str(dami_causal_dir), "--port", str(port)])
+    assert result.exit_code == 2 and f"cannot listen on 127.0.0.1:{port}" in result.output
+    assert "serving" not in result.output
+    result = runner.invoke(app, ["serve", str(dami_causal_dir), "--host", "no-such-host.invalid"])
+    assert result.exit_code == 2 and "not an address of this machine" in result.output

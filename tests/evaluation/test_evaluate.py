@@ -100,6 +100,7 @@ def test_write_predictions_rows(tmp_path: Path) -> None:
     # The predictions schema shared with `mhch predict` and the service.
     assert rows[0] == {
         "dialogue_id": "d0",
+        "dialogue_index": 0,
         "scored": True,
         "index": 0,
         "role": "customer",
@@ -111,6 +112,7 @@ def test_write_predictions_rows(tmp_path: Path) -> None:
         "label": "transferable",
     }
     assert [r["transfer"] for r in rows] == [True, False, True, True, False]
+    assert {(r["dialogue_id"], r["dialogue_index"]) for r in rows} == {("d0", 0), ("d1", 1)}
     assert [p.name for p in path.parent.iterdir()] == ["pred.jsonl"]  # no temp file left
 
 

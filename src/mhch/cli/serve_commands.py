@@ -85,6 +85,7 @@ def serve(
 
     try:
         _check_threshold(threshold)
+        _check_port_free(host, port)  # before the model loads and "serving ..." is printed
         predictor = HandoffPredictor(
             run,
             threshold=threshold,
@@ -115,6 +116,25 @@ def serve(
     gc.collect()
     gc.freeze()
     uvicorn.run(service, host=host, port=port, log_level="info")
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Refuse a host:port that cannot be bound (in use, or not this machine's address)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise ValueError(f"--host {host!r}: not an address of this machine ({err.strerror})") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise ValueError(
+                f"cannot listen on {host}:{port}: {err.strerror} (another server on that port? choose --port)"
+            ) from None
 
 
 @commands.command("predict")

@@ -170,11 +170,12 @@ def prediction_rows(preds: Sequence[DialoguePrediction], threshold: float = 0.5)
     and the service (docs/serving.md "Predictions schema"): ``transfer`` is
     ``transfer_probability > threshold``."""
     rows = []
-    for p in preds:
+    for number, p in enumerate(preds):
         for i, (role, label, prob) in enumerate(zip(p.roles, p.labels, p.transfer_probs, strict=True)):
             rows.append(
                 {
                     "dialogue_id": p.id,
+                    "dialogue_index": number,  # the dialogue's place in the split part
                     "scored": True,
                     "index": i,
                     "role": role.value,
