@@ -14,3 +14,11 @@ def test_config_resolution_fills_only_missing_fields() -> None:
         RunConfig(model="logreg", data="x", batch_size=0)
     with pytest.raises(ValueError, match="extra"):
         RunConfig(model="logreg", data="x", epoch=3)  # type: ignore[call-arg]
+
+
+@pytest.mark.parametrize("value", [True, "3", 3.0])
+def test_counts_are_integers_not_booleans_strings_or_floats(value: object) -> None:
+    """Lax validation made JSON/TOML `true` one epoch and "3" three; a count is an integer."""
+    for field in ("epochs", "seed", "fold", "batch_size", "word2vec_epochs"):
+        with pytest.raises(ValueError, match=rf"{field}\n.*valid integer"):
+            RunConfig(model="rssn", data="makeup2", **{field: value})

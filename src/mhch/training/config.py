@@ -9,27 +9,28 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
 from mhch.catalog import TrainingDefaults, get_spec
 from mhch.text.word2vec import Word2VecParams
 
 
 class RunConfig(BaseModel):
+    # Counts are StrictInt: JSON/TOML true is not 1 epoch, and "3" or 3.0 are typos, not counts.
     model_config = ConfigDict(extra="forbid")
 
     model: str  # registry name: dami, rssn, logreg, cem-rssn-u, ...
     model_params: dict[str, Any] = Field(default_factory=dict)  # validated by the model's own config class
     data: str  # registry dataset name, or a path to a .json/.jsonl dialogue file
     data_dir: str | None = None  # where registry datasets live (else $MHCH_DATA_DIR)
-    fold: int = 0  # public-subset fold (ignored with an original split)
-    n_folds: int = 5
-    seed: int = 0
-    epochs: int | None = None  # None = the model's documented default (TrainingDefaults)
-    batch_size: int | None = None
+    fold: StrictInt = 0  # public-subset fold (ignored with an original split)
+    n_folds: StrictInt = 5
+    seed: StrictInt = 0
+    epochs: StrictInt | None = None  # None = the model's documented default (TrainingDefaults)
+    batch_size: StrictInt | None = None
     lr: float | None = None
     weight_decay: float | None = None
-    max_steps_per_epoch: int | None = None  # tiny runs (tests, quick profile)
+    max_steps_per_epoch: StrictInt | None = None  # tiny runs (tests, quick profile)
     threshold: float = 0.5
     # Weight of transferable utterances in the handoff loss (> 0), for corpora where transfers
     # are rare; None (the default) keeps the papers' unweighted loss.
@@ -55,7 +56,7 @@ class RunConfig(BaseModel):
     # Passes of word2vec over its corpus (with word_vectors "word2vec" / "word2vec-only"); None =
     # gensim's 5, which suits large corpora: on a few hundred dialogues most rows stay near their
     # tiny initial values (docs/data.md §10).
-    word2vec_epochs: int | None = None
+    word2vec_epochs: StrictInt | None = None
     device: str = "cpu"
 
     @field_validator("word2vec_epochs")
