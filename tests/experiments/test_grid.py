@@ -242,3 +242,48 @@ def test_extra_data_that_cannot_apply_fails_when_the_grid_is_planned(
     run that names it."""
     with pytest.raises(GridError, match=rf"x.toml: run {model} on {data}: .*{message}"):
         expand(parse_grid(_one_run_grid(data, model, overrides), "x.toml"), is_available=everything)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [  # typos that used to drop the sweep or a model's runs without a word
+        (
+            ('model = "cem-rssn-full"', 'model = "cem-rssn-u"'),
+            r"sweep.model 'cem-rssn-u' is not among grid.models",
+        ),
+        (('datasets = ["makeup2"]\n"""', 'datasets = ["makeup3"]\n"""'), r"sweep.datasets \['makeup3'\]"),
+        (
+            ('rssn = ["makeup2"]', 'rssn = ["makeup3"]'),
+            r"restrict.rssn: \['makeup3'\] are not among grid.datasets",
+        ),
+    ],
+)
+def test_typos_in_the_sweep_and_restrict_tables_are_errors(change: tuple[str, str], message: str) -> None:
+    assert change[0] in GRID + '"""'
+    text = (GRID + '"""').replace(*change).removesuffix('"""')
+    with pytest.raises(GridError, match=message):
+        parse_grid(text, "t.toml")
+
+
+def test_a_restrict_table_for_an_unknown_model_and_every_sweep_value_are_checked() -> None:
+    typo = parse_grid(GRID.replace('rssn = ["makeup2"]', 'rsn = ["makeup2"]'), "t.toml")
+    with pytest.raises(GridError, match=r"\[restrict.rsn\]: unknown model 'rsn'"):
+        expand(typo, is_available=everything)
+    # only the first value used to be validated: a bad later one failed its run, after the others trained
+    late = parse_grid(GRID.replace("values = [0.0, 0.01, 1.0]", "values = [0.5, -0.1]"), "t.toml")
+    with pytest.raises(GridError, match=r"sweep.values\[1\] = -0.1 \(eta_c of cem-rssn-full\): eta_c"):
+        expand(late, is_available=everything)
+
+
+def test_a_model_that_restrict_leaves_without_runs_is_noted() -> None:
+    spec = parse_grid(GRID, "t.toml").narrowed(datasets=["clothing"])  # rssn family: makeup2 only
+    exp = expand(spec, is_available=everything)
+    assert {r.config.model for r in exp.runs} == {"dami"}
+    assert "no runs for rssn, cem-rssn-full: [restrict] keeps them off every dataset" in " ".join(exp.notes)
+
+
+def test_datasets_named_on_the_command_line_are_never_swapped_for_the_fallback() -> None:
+    spec = parse_grid(GRID.replace("seeds = [3]", 'seeds = [3]\nfallback_dataset = "synth"'), "t.toml")
+    assert {r.config.data for r in expand(spec, is_available=lambda n: n == "synth").runs} == {"synth"}
+    with pytest.raises(GridError, match="dataset 'clothes' not found; or drop it with --data"):
+        expand(spec.narrowed(datasets=["clothes"]), is_available=lambda n: n == "synth")

@@ -141,6 +141,22 @@ class GridSpec(_Strict):
             stray = sorted(set(self.sweep.seeds) - set(self.grid.seeds))
             if stray:
                 raise ValueError(f"sweep.seeds {stray} are not among grid.seeds {self.grid.seeds}")
+        # Checked on the file as written (narrowing with --models/--data may drop them later):
+        # a typo here would silently drop the sweep, or a model's runs.
+        if self.sweep is not None and self.sweep.model not in self.grid.models:
+            raise ValueError(f"sweep.model {self.sweep.model!r} is not among grid.models {self.grid.models}")
+        if self.sweep is not None and self.sweep.datasets is not None:
+            unlisted = [d for d in self.sweep.datasets if d not in self.grid.datasets]
+            if unlisted:
+                raise ValueError(
+                    f"sweep.datasets {unlisted} are not among grid.datasets {self.grid.datasets}"
+                )
+        for model, names in self.restrict.items():
+            outside = [d for d in names if d not in self.grid.datasets]
+            if outside:
+                raise ValueError(
+                    f"restrict.{model}: {outside} are not among grid.datasets {self.grid.datasets}"
+                )
         return self
 
     @property
@@ -167,6 +183,8 @@ class GridSpec(_Strict):
             if values
         }
         merged = self.grid.model_dump() | update
+        if datasets:  # datasets asked for by name are never swapped or dropped for missing files
+            merged |= {"fallback_dataset": None, "skip_missing": False}
         try:
             grid = GridSection.model_validate(merged)
         except ValidationError as err:
@@ -325,24 +343,32 @@ def _check_models(spec: GridSpec) -> None:
     from mhch.catalog import get_spec
 
     # A typo in a per-model table would otherwise be ignored without a word.
-    for table, models in (("params", spec.params), ("model_overrides", spec.model_overrides)):
+    tables = (("params", spec.params), ("model_overrides", spec.model_overrides), ("restrict", spec.restrict))
+    for table, models in tables:
         for model in models:
             try:
                 get_spec(model)
             except KeyError as err:
                 raise GridError(f"{spec.source}: [{table}.{model}]: {err.args[0]}") from None
+    sweep = spec.sweep
     for model in spec.grid.models:
         try:
             config_cls = get_spec(model).config_cls
         except KeyError as err:
             raise GridError(f"{spec.source}: {err.args[0]}") from None
         params = spec.params.get(model, {})
-        if spec.sweep is not None and spec.sweep.model == model:
-            params = params | {spec.sweep.param: spec.sweep.values[0]}
         try:
             config_cls.model_validate(params)
         except ValidationError as err:
             raise GridError(f"{spec.source}: params.{model}: {_describe(err)}") from None
+        if sweep is None or sweep.model != model:
+            continue
+        for i, value in enumerate(sweep.values):  # every value, not the first: each is a run
+            try:
+                config_cls.model_validate(params | {sweep.param: value})
+            except ValidationError as err:
+                where = f"sweep.values[{i}] = {value!r} ({sweep.param} of {model})"
+                raise GridError(f"{spec.source}: {where}: {_describe(err)}") from None
 
 
 def expand(
@@ -446,4 +472,7 @@ def expand(
                 for value in sweep.values:
                     params = spec.params.get(sweep.model, {}) | {sweep.param: value}
                     add(sweep.model, data, params, in_sweep=True, seeds=seeds)
+    idle = [m for m in g.models if not any(run.config.model == m for run in runs)]
+    if idle:  # [restrict] keeps them off every dataset left: say so rather than drop them silently
+        notes.append(f"no runs for {', '.join(idle)}: [restrict] keeps them off every dataset of this grid")
     return Expansion(runs=runs, datasets=datasets, notes=notes)
