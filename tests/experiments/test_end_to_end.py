@@ -118,6 +118,29 @@ def test_a_second_invocation_skips_the_complete_runs(grid_file: Path, local_out:
     output = _reproduce(grid_file, local_out)
     assert "4 runs: 4 were already complete, 0 ran here" in output
     assert _metrics(local_out) == before
+    # OUT/reproduce-log.jsonl: what the call that ran something was asked, and how each run ended
+    # (the second call ran nothing, so it adds no line)
+    (logged,) = [json.loads(line) for line in (local_out / "reproduce-log.jsonl").read_text().splitlines()]
+    assert logged["grid_source"] == str(grid_file) == logged["options"]["grid"]
+    assert logged["options"]["jobs"] == 1 and logged["options"]["profile"] is None
+    assert logged["grid"]["grid"]["models"] == ["rssn", "cem-rssn-full"]
+    assert logged["runs"] == 4 and logged["already_complete"] == 0 and logged["code_version"]
+    assert sorted(r["run"] for r in logged["ran"]) == sorted(before)
+    assert {r["status"] for r in logged["ran"]} == {"done"}
+
+
+def test_a_setting_that_cannot_start_stops_the_grid_before_any_run(grid_file: Path, tmp_path: Path) -> None:
+    """Without pre_epochs = 0, CEM's one epoch is all pretraining: every run of it would fail
+    after the others trained; the whole grid is refused at once, dry run included."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text(grid_file.read_text().replace("pre_epochs = 0\n", ""), encoding="utf-8")
+    for extra in ((), ("--dry-run", "--no-calibrate")):
+        args = ["reproduce", "--grid", str(bad), "--out", str(tmp_path / "o"), "--jobs", "1", *extra]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 2, result.output
+        assert "1 setting(s) cannot start, nothing was run" in result.output
+        assert "cem-rssn-full on " in result.output and "all are pretraining" in result.output
+    assert not (tmp_path / "o" / "runs").exists() or not any((tmp_path / "o" / "runs").iterdir())
 
 
 def test_dry_run_lists_the_grid_and_its_cost(grid_file: Path, tmp_path: Path) -> None:

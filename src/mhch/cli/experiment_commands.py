@@ -64,12 +64,15 @@ def reproduce(
     Runs whose directory is already complete are skipped, so an interrupted grid resumes
     where it stopped. The report is rebuilt from every run directory under OUT/runs/.
     """
+    from datetime import UTC, datetime
+
     from mhch.experiments.dryrun import dry_run as print_dry_run
     from mhch.experiments.executors import default_jobs, make_executor
     from mhch.experiments.grid import load_grid, load_profile
-    from mhch.experiments.runner import plan_grid
+    from mhch.experiments.runner import plan_grid, preflight, record_invocation
     from mhch.experiments.runner import reproduce as run_grid
 
+    started = datetime.now(UTC).isoformat(timespec="seconds")
     try:
         spec = load_grid(grid) if grid is not None else load_profile(profile)
         spec = spec.narrowed(
@@ -87,11 +90,17 @@ def reproduce(
         plan = plan_grid(spec, out_dir, data_dir=data_dir)
         for note in plan.expansion.notes:
             _err.print(f"note: {escape(note)}", highlight=False)
+        preflight(plan)  # every setting against its data, before a run trains (or is priced)
         if dry_run:
             print_dry_run(plan, n_jobs, out_dir, calibrate=calibrate, out=_out, err=_err)
             return
         runner = make_executor(executor, jobs=n_jobs, address=address)
         result = run_grid(plan, out_dir, runner, console=_err)
+        if result.results:
+            options = {"grid": None if grid is None else str(grid), "profile": None if grid else profile,
+                       "data": data, "models": models, "folds": folds, "seeds": seeds, "jobs": n_jobs,
+                       "executor": executor, "data_dir": data_dir}  # fmt: skip
+            record_invocation(out_dir, spec, result, options, started)
     except typer.Exit:
         raise
     except KeyboardInterrupt:

@@ -6,11 +6,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 
 from mhch.experiments.executors import LocalExecutor, RayExecutor, RunJob, RunResult
-from mhch.experiments.grid import Expansion, GridRun, GridSpec, expand
+from mhch.experiments.grid import Expansion, GridError, GridRun, GridSpec, expand
 from mhch.experiments.progress import GridProgress
 from mhch.experiments.records import RUNS_DIR
 from mhch.experiments.report import ReportResult, build_report
@@ -28,6 +29,7 @@ class PlannedRun:
 class Plan:
     expansion: Expansion
     runs: list[PlannedRun]
+    source: str = "<grid>"  # the grid file or profile, for messages
 
     @property
     def todo(self) -> list[PlannedRun]:
@@ -61,7 +63,57 @@ def plan_grid(spec: GridSpec, out_dir: Path, *, data_dir: str | None = None) -> 
         else:
             status = "pending"
         planned.append(PlannedRun(run=run, run_dir=run_dir, status=status))
-    return Plan(expansion=expansion, runs=planned)
+    return Plan(expansion=expansion, runs=planned, source=spec.source)
+
+
+def preflight(plan: Plan) -> None:
+    """Build the model of every setting still to run against its data, once per setting, and
+    fail with every cell that cannot start (labels the model needs that the data lack, vectors
+    of another width, epochs that are all pretraining) before any run trains; a grid otherwise
+    trains the cells that can and fails the others one at a time, hours in."""
+    import dataclasses
+
+    from mhch.training.data import PreparedData, prepare_data
+    from mhch.training.trainer import build_run_model
+    from mhch.training.word_vectors import SOURCE_WORD2VEC, plan_word_vectors
+
+    prepared: dict[tuple[object, ...], PreparedData | str] = {}
+    checked: set[str] = set()
+    problems: list[str] = []
+    for planned in plan.todo:
+        config = planned.run.config.resolved()
+        # one check per setting: the fold and seed change no requirement
+        setting = config.model_copy(update={"fold": 0, "seed": 0}).model_dump_json()
+        if setting in checked:
+            continue
+        checked.add(setting)
+        data_key = (config.data, config.data_dir, config.n_folds, repr(sorted((config.text or {}).items())),
+                    config.extra_train, config.extra_train_labels)  # fmt: skip
+        if data_key not in prepared:
+            try:
+                prepared[data_key] = prepare_data(config)
+            except ValueError as err:
+                prepared[data_key] = str(err)
+        data = prepared[data_key]
+        where = f"{config.model} on {config.data}"
+        if isinstance(data, str):
+            problems.append(f"{where}: {data}")
+            continue
+        try:
+            if (
+                plan_word_vectors(config, data).source == SOURCE_WORD2VEC
+            ):  # the run trains its own, of its width
+                data = dataclasses.replace(
+                    data, data_info=dataclasses.replace(data.data_info, embeddings=None)
+                )
+            build_run_model(config, data)
+        except ValueError as err:
+            problems.append(f"{where}: {err}")
+    if problems:
+        listed = "\n  ".join(dict.fromkeys(problems))
+        raise GridError(
+            f"{plan.source}: {len(problems)} setting(s) cannot start, nothing was run:\n  {listed}"
+        )
 
 
 def execute_plan(
@@ -80,6 +132,37 @@ def execute_plan(
     )
     with progress:
         return executor.run(jobs, progress.on_update)
+
+
+INVOCATIONS = "reproduce-log.jsonl"  # OUT/: one line per `mhch reproduce` that ran anything
+
+
+def record_invocation(
+    out_dir: Path, spec: GridSpec, result: ReproduceResult, options: dict[str, Any], started: str
+) -> None:
+    """Append to OUT/reproduce-log.jsonl what this call was asked (its options, and the grid as
+    read and narrowed), the code it ran, and how each run it ran ended: the grid file may change
+    or be lost, and a failed cell leaves no metrics to be reported from."""
+    from datetime import UTC, datetime
+
+    from mhch.atomic import append_json_line
+    from mhch.training.rundir import code_version
+
+    record = {
+        "started": started,
+        "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+        "options": options,
+        "grid_source": spec.source,
+        "grid": spec.model_dump(mode="json", exclude={"source"}),
+        "code_version": code_version(),
+        "runs": len(result.plan.runs),
+        "already_complete": len(result.plan.complete),
+        "ran": [
+            {"run": r.job.run_dir.name, "status": r.status, "seconds": round(r.seconds, 1), "error": r.error}
+            for r in result.results
+        ],
+    }
+    append_json_line(Path(out_dir) / INVOCATIONS, record)
 
 
 def reproduce(

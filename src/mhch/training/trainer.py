@@ -414,22 +414,19 @@ def _check_selection_labels(model: str, metric: str, info: DataInfo, dataset: st
         )
 
 
-def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
-    """Seed, prepare the data, build the model and optimiser, write the run files, resume."""
-    assert config.lr is not None and config.weight_decay is not None
-    defaults = config.training_defaults()
-    _seed_everything(config.seed)
-    data, word_vectors = resolve_word_vectors(config, prepare_data(config), run_dir)
+def build_run_model(config: RunConfig, data: PreparedData) -> tuple[MHCHModel, ModelConfig]:
+    """The run's model for its data, or the error that stops the run before its first epoch:
+    labels the model trains or selects on that the data lack, vectors of another width, epochs
+    that are all pretraining. A grid calls it for every setting before it starts any
+    (:func:`mhch.experiments.runner.preflight`)."""
+    config = config.resolved()
     try:
         model, model_config = build_model(config.model, config.model_params, data.data_info)
     except MissingLabelsError as err:
         raise ValueError(f"dataset {data.dataset_name!r}: {err}") from None
-    _check_selection_labels(config.model, defaults.selection_metric, data.data_info, data.dataset_name)
-    # Statistics of the training part only (models/base.py contract); before _resume, which
-    # restores the same values from the checkpoint.
-    model.fit_training_part(data.split.train)
-    if config.handoff_class_weight is not None:  # an explicit weight wins over a model's own
-        model.handoff_class_weight = config.handoff_class_weight  # read by the model's loss
+    _check_selection_labels(
+        config.model, config.training_defaults().selection_metric, data.data_info, data.dataset_name
+    )
     assert config.epochs is not None
     if not any(model.selectable_epoch(epoch) for epoch in range(1, config.epochs + 1)):
         raise ValueError(
@@ -437,6 +434,21 @@ def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
             "(all are pretraining), so no epoch could be selected; train for more epochs or "
             "shorten the pretraining (--param pre_epochs=N)"
         )
+    return model, model_config
+
+
+def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
+    """Seed, prepare the data, build the model and optimiser, write the run files, resume."""
+    assert config.lr is not None and config.weight_decay is not None
+    defaults = config.training_defaults()
+    _seed_everything(config.seed)
+    data, word_vectors = resolve_word_vectors(config, prepare_data(config), run_dir)
+    model, model_config = build_run_model(config, data)
+    # Statistics of the training part only (models/base.py contract); before _resume, which
+    # restores the same values from the checkpoint.
+    model.fit_training_part(data.split.train)
+    if config.handoff_class_weight is not None:  # an explicit weight wins over a model's own
+        model.handoff_class_weight = config.handoff_class_weight  # read by the model's loss
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     _write_run_files(run_dir, config, data, model_config, model, defaults.selection_metric, word_vectors)
