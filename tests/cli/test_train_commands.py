@@ -278,6 +278,9 @@ def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Pat
     labels = json.loads((run_dir / "meta.json").read_text())["split_labels"]
     assert labels["train"]["labelled"] > 0 and all(part["transferable"] == 0 for part in labels.values())
     assert "none of the training part's" in trained.output and "cannot learn to hand off" in trained.output
+    assert "was already complete" not in trained.output
+    again = runner.invoke(app, args)  # the same command again: says it trained nothing
+    assert again.exit_code == 0 and f"{run_dir} was already complete" in again.output
     chosen = runner.invoke(app, ["threshold", str(run_dir), "--target", "f1"])
     assert chosen.exit_code == 2 and "no transferable utterance, so f1 cannot tell" in chosen.output
     assert not (run_dir / "threshold.json").exists()

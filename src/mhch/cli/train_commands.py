@@ -240,7 +240,15 @@ def train(
             device=device,
         )
         run_dir = out if out is not None else default_out_dir(model, data, fold, seed)
+        from mhch.training.rundir import is_complete
+
+        finished_before = is_complete(Path(run_dir))
         metrics = train_run(config, run_dir, progress=not no_progress)
+        if finished_before:
+            warn(
+                f"note: {run_dir} was already complete: these are its recorded test metrics, nothing was "
+                "trained (choose another --out, or delete it, to train again)"
+            )
     except KeyboardInterrupt:
         _err.print("interrupted: run the same command again to resume from the last completed epoch")
         raise typer.Exit(EXIT_INTERRUPTED) from None

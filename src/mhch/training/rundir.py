@@ -22,6 +22,7 @@ it first, so a damaged or hand-edited run directory is refused with an error nam
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import subprocess
@@ -129,8 +130,10 @@ class LoadedRun:
 
 @cache
 def code_version() -> str:
-    """The git commit of the mhch checkout (with "-dirty" for uncommitted changes), or the
-    package version when mhch is not running from a git checkout."""
+    """The git commit of the mhch checkout, or the package version when mhch is not running
+    from a git checkout. Uncommitted changes to tracked files add ``-dirty-`` and the first 12
+    hex digits of the sha256 of ``git diff HEAD``: two runs on different uncommitted code never
+    share a version, and a kept diff can be matched to the runs it produced."""
     root = Path(__file__).resolve().parents[3]
     fallback = mhch.__version__
     if not (root / ".git").exists() or not (root / "src" / "mhch").is_dir():
@@ -145,14 +148,16 @@ def code_version() -> str:
             timeout=10,
             check=True,
         )
-        return out.stdout.strip()
+        return out.stdout
 
     try:
-        sha = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        sha = git("rev-parse", "HEAD").strip()
+        if not git("status", "--porcelain", "--untracked-files=no").strip():
+            return sha
+        diff = git("diff", "HEAD", "--no-color", "--no-ext-diff")
     except (OSError, subprocess.SubprocessError):
         return fallback
-    return f"{sha}-dirty" if dirty else sha
+    return f"{sha}-dirty-{hashlib.sha256(diff.encode()).hexdigest()[:12]}"
 
 
 def is_complete(run_dir: Path) -> bool:
