@@ -287,3 +287,14 @@ def test_datasets_named_on_the_command_line_are_never_swapped_for_the_fallback()
     assert {r.config.data for r in expand(spec, is_available=lambda n: n == "synth").runs} == {"synth"}
     with pytest.raises(GridError, match="dataset 'clothes' not found; or drop it with --data"):
         expand(spec.narrowed(datasets=["clothes"]), is_available=lambda n: n == "synth")
+
+
+def test_command_line_values_and_the_fallback_are_named_in_their_errors(tmp_path: Path) -> None:
+    spec = parse_grid(GRID, "t.toml")
+    with pytest.raises(GridError, match=r"t.toml with --folds 7: .*grid.folds \[7\] outside 0..4"):
+        spec.narrowed(folds=[7])
+    typo = parse_grid(
+        '[grid]\ndatasets = ["clothes"]\nmodels = ["logreg"]\nfallback_dataset = "synht"', "f.toml"
+    )
+    with pytest.raises(GridError, match=r"f.toml: grid.fallback_dataset: unknown dataset 'synht'"):
+        expand(typo, data_dir=str(tmp_path))  # clothes is missing under the empty data dir

@@ -188,7 +188,9 @@ class GridSpec(_Strict):
         try:
             grid = GridSection.model_validate(merged)
         except ValidationError as err:
-            raise GridError(f"{self.source}: {_describe(err)}") from None
+            options = {"datasets": "--data", "models": "--models", "folds": "--folds", "seeds": "--seeds"}
+            given = ", ".join(f"{options[axis]} {','.join(map(str, v))}" for axis, v in update.items())
+            raise GridError(f"{self.source} with {given}: {_describe(err)}") from None
         narrowed = self.model_copy(update={"grid": grid})
         narrowed._declared = self.declared_datasets
         return narrowed
@@ -397,6 +399,13 @@ def expand(
         if reason is None:
             chosen = name
         elif g.fallback_dataset:
+            if is_available is None:  # the stand-in must itself be there (a typo, or missing too)
+                try:
+                    fallback_missing = missing_reason(g.fallback_dataset, data_dir)
+                except GridError as err:
+                    raise GridError(f"{spec.source}: grid.fallback_dataset: {err}") from None
+                if fallback_missing is not None:
+                    raise GridError(f"{spec.source}: grid.fallback_dataset: {fallback_missing}")
             chosen = substitute[name] = g.fallback_dataset
             notes.append(f"{reason}: using {g.fallback_dataset!r} instead")
         elif g.skip_missing:
