@@ -189,8 +189,10 @@ def test_shipped_profiles_expand() -> None:
     paper = load_profile("paper")
     full = expand(paper, is_available=everything)
     assert all(r.config.epochs is None for r in full.runs)  # the documented defaults
-    # Table 1 family (2 models x 2 datasets) + Table 3 family (5 x 2) = 14 cells x 15 + sweep 7 x 15
-    assert len(full.runs) == 14 * 15 + 7 * 15
+    # Table 1 family (2 models + the like-for-like backbone x 2 datasets) + Table 3 family (5 + the
+    # like-for-like backbone x 2) = 18 cells x 15 + sweep 7 x 15
+    assert len(full.runs) == 18 * 15 + 7 * 15
+    assert {"rssn-cem-backbone", "dami-cem-backbone"} <= {r.config.model for r in full.runs}
     with pytest.raises(GridError, match="unknown profile"):
         load_profile("fast")
 
