@@ -72,8 +72,17 @@ def summarize_plan(plan: Plan, estimate: GridEstimate | None) -> PlanSummary:
 
 def plan_table(summary: PlanSummary, title: str) -> Table:
     table = Table(title=title)
+    # the model and setting name the row: never cut (cem-rssn-u/c/full differ only at the end)
+    whole = {
+        "model": max((len(k[0]) for k in summary.rows), default=5),
+        "data": min(14, max((len(k[1]) for k in summary.rows), default=4)),  # a path may be long
+        "setting": 8,
+    }
     for column in COLUMNS:
-        table.add_column(column)
+        if column in whole:
+            table.add_column(column, min_width=whole[column], no_wrap=True)
+        else:
+            table.add_column(column)
     for (model, data, eta_c, setting), row in summary.rows.items():
         est = row.estimates
         table.add_row(
