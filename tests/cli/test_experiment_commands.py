@@ -75,3 +75,15 @@ def test_dry_run_shows_each_setting_by_its_run_directory_hash(tmp_path: Path) ->
     assert identity(config) == {"epochs": 1}
     assert "2 runs to do (0 complete)" in result.output
     assert not out.exists()  # a dry run writes nothing
+
+
+def test_dry_run_rows_keep_their_whole_model_names_on_an_80_column_terminal(tmp_path: Path) -> None:
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["logreg", "rssn-cem-backbone"]\n[overrides]\nepochs = 1\n',
+        encoding="utf-8",
+    )
+    args = ["reproduce", "--grid", str(grid), "--out", str(tmp_path / "o"), "--dry-run", "--no-calibrate"]
+    result = CliRunner().invoke(app, args, env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    assert "│ rssn-cem-backbone │" in result.output and "│ logreg" in result.output
