@@ -54,6 +54,12 @@ def test_report_command(grid_out: Path, tmp_path: Path) -> None:
     missing = runner.invoke(app, ["report", str(tmp_path / "nothing")])
     assert missing.exit_code == 2
     assert "no runs/ directory" in missing.output
+    # the runs/ folder itself, or one run, given instead of the folder above: say which to give
+    runs = grid_out / "runs"
+    inside = runner.invoke(app, ["report", str(runs)])
+    assert inside.exit_code == 2 and f"`mhch report {grid_out}`" in inside.output
+    one = runner.invoke(app, ["report", str(next(runs.iterdir()))])
+    assert one.exit_code == 2 and "is one run directory" in one.output
 
 
 def test_dry_run_shows_each_setting_by_its_run_directory_hash(tmp_path: Path) -> None:

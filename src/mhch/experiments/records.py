@@ -151,6 +151,19 @@ def load_runs(out_dir: Path) -> LoadedRuns:
     """Every complete run under OUT/runs/ (a run is complete once metrics.json exists)."""
     runs_dir = Path(out_dir) / RUNS_DIR
     if not runs_dir.is_dir():
+        out = Path(out_dir)
+        if (out / METRICS).exists():
+            raise ReportError(
+                f"{out_dir}: is one run directory; `mhch evaluate {out_dir}` shows its metrics, and "
+                f"`mhch report` takes the folder that holds {RUNS_DIR}/"
+            )
+        if any(out.glob(f"*/{METRICS}")):
+            hint = (
+                f"`mhch report {out.parent}`" if out.name == RUNS_DIR else f"move them into {out / RUNS_DIR}/"
+            )
+            raise ReportError(
+                f"{out_dir}: holds run directories itself, not a {RUNS_DIR}/ folder of them; {hint}"
+            )
         raise ReportError(f"{out_dir}: no {RUNS_DIR}/ directory; run `mhch reproduce --out {out_dir}` first")
     loaded = LoadedRuns(records=[])
     for run_dir in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
