@@ -193,7 +193,7 @@ def test_a_csv_file_is_named_as_csv_once_not_as_bad_json_per_row(tmp_path: Path)
 
 
 def test_validate_warns_of_what_reads_but_will_surprise(tmp_path: Path) -> None:
-    path = tmp_path / "logs.jsonl"
+    path = tmp_path / "logs (1).jsonl"  # a browser download's name: the " (" is no line marker
     records = [
         {"id": "chat-1", "utterances": [_utterance(), _utterance("agent", "  ")]},
         {"id": "chat-1", "utterances": [_utterance()]},

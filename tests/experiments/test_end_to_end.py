@@ -138,8 +138,8 @@ def test_a_setting_that_cannot_start_stops_the_grid_before_any_run(grid_file: Pa
         args = ["reproduce", "--grid", str(bad), "--out", str(tmp_path / "o"), "--jobs", "1", *extra]
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 2, result.output
-        assert "1 setting(s) cannot start, nothing was run" in result.output
-        assert "cem-rssn-full on " in result.output and "all are pretraining" in result.output
+        assert "1 setting(s) or run(s) cannot start, nothing was run" in result.output
+        assert "cem-rssn-full (backbone=" in result.output and "all are pretraining" in result.output
     assert not (tmp_path / "o" / "runs").exists() or not any((tmp_path / "o" / "runs").iterdir())
 
 
@@ -158,3 +158,21 @@ def test_ray_executor_writes_the_same_report(grid_file: Path, local_out: Path) -
     assert (ray_out / "report.md").read_text(encoding="utf-8") == (local_out / "report.md").read_text(
         encoding="utf-8"
     )
+
+
+def test_a_run_directory_trained_on_other_data_stops_the_grid(
+    grid_file: Path, local_out: Path, tmp_path: Path
+) -> None:
+    """A complete run whose data file was edited since would be reported beside new runs."""
+    import shutil
+
+    out = tmp_path / "edited"
+    shutil.copytree(local_out / "runs", out / "runs")
+    victim = sorted((out / "runs").iterdir())[0]
+    meta = json.loads((victim / "meta.json").read_text())
+    (victim / "meta.json").write_text(json.dumps(meta | {"data_fingerprint": "0" * 64}))
+    args = ["reproduce", "--grid", str(grid_file), "--out", str(out), "--dry-run", "--no-calibrate"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert f"{victim.name}: its complete run trained on other data" in result.output
+    assert "000000000000 -> " in result.output

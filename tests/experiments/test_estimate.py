@@ -113,3 +113,23 @@ def test_a_run_training_its_own_word2vec_pays_for_its_passes(tiny_jsonl: Path) -
     _, _, plain = run_seconds(base, cost, sizes["random"])
     _, _, longer = run_seconds(base, cost, sizes["w2v12"])
     assert longer - plain == pytest.approx(12 * tokens / WORD2VEC_TOKENS_PER_SECOND)
+
+
+def test_the_estimate_prepares_each_split_once_whatever_the_models(
+    tiny_jsonl: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Split sizes were prepared once per model and fold: minutes per model on a large raw-text file."""
+    import mhch.training.data as data_module
+    from mhch.experiments.estimate import estimate_grid
+    from mhch.experiments.grid import expand, parse_grid
+
+    calls: list[int] = []
+    real = data_module.prepare_data
+    monkeypatch.setattr(data_module, "prepare_data", lambda config: calls.append(config.fold) or real(config))
+    grid = f"""[grid]\ndatasets = ["{tiny_jsonl}"]\nmodels = ["logreg", "rssn", "dami"]\nfolds = [0, 1]
+[overrides]\nword_vectors = "word2vec"\n"""
+    runs = expand(parse_grid(grid, "t.toml")).runs
+    estimate = estimate_grid(runs, 2, calibrated=False)
+    assert len(estimate.runs) == 6 and sorted(calls) == [0, 1]
+    noted = [n for n in estimate.notes if "trains its own word2vec" in n]
+    assert len(noted) == 2 and all("on fold 0" in n for n in noted)  # rssn and dami, once each

@@ -463,6 +463,10 @@ def test_a_finished_run_refuses_data_that_changed_since(tmp_path: Path) -> None:
     for part in ("test", "validation"):
         with pytest.raises(ValueError, match=rf"data changed since the run trained on it.*its {part} part"):
             api.evaluate(run_dir, split=part)
+    with pytest.raises(
+        ValueError, match="data changed since the run trained on it"
+    ):  # the same file, spelt otherwise
+        api.evaluate(run_dir, data=str(data.parent / "." / data.name))
     # another file, named explicitly, is the same split protocol on other data: allowed
     other = tmp_path / "other.jsonl"
     write_jsonl(make_dialogues(42, seed=0), other)

@@ -22,3 +22,10 @@ def test_counts_are_integers_not_booleans_strings_or_floats(value: object) -> No
     for field in ("epochs", "seed", "fold", "batch_size", "word2vec_epochs"):
         with pytest.raises(ValueError, match=rf"{field}\n.*valid integer"):
             RunConfig(model="rssn", data="makeup2", **{field: value})
+
+
+def test_a_numpy_integer_is_a_count() -> None:
+    import numpy as np
+
+    config = RunConfig(model="rssn", data="makeup2", seed=np.int64(3), epochs=np.int32(2))
+    assert (config.seed, config.epochs) == (3, 2) and type(config.seed) is int

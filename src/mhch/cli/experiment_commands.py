@@ -71,8 +71,9 @@ def reproduce(
     from mhch.experiments.grid import load_grid, load_profile
     from mhch.experiments.runner import plan_grid, preflight, record_invocation
     from mhch.experiments.runner import reproduce as run_grid
+    from mhch.training.rundir import code_version
 
-    started = datetime.now(UTC).isoformat(timespec="seconds")
+    started, code = datetime.now(UTC).isoformat(timespec="seconds"), code_version()
     try:
         spec = load_grid(grid) if grid is not None else load_profile(profile)
         spec = spec.narrowed(
@@ -100,7 +101,7 @@ def reproduce(
             options = {"grid": None if grid is None else str(grid), "profile": None if grid else profile,
                        "data": data, "models": models, "folds": folds, "seeds": seeds, "jobs": n_jobs,
                        "executor": executor, "data_dir": data_dir}  # fmt: skip
-            record_invocation(out_dir, spec, result, options, started)
+            record_invocation(out_dir, spec, result, options, started, code)
     except typer.Exit:
         raise
     except KeyboardInterrupt:

@@ -119,18 +119,17 @@ def serve(
 
 
 def _check_port_free(host: str, port: int) -> None:
-    """Refuse a host:port that cannot be bound (in use, or not this machine's address)."""
+    """Refuse a host:port that cannot be bound (in use, or not this machine's address), binding
+    it as uvicorn will: IPv6 where the host has a ':', else IPv4."""
     import socket
 
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except socket.gaierror as err:
-        raise ValueError(f"--host {host!r}: not an address of this machine ({err.strerror})") from None
-    family, kind, proto, _, address = infos[0]
-    with socket.socket(family, kind, proto) as probe:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
         try:
-            probe.bind(address)
+            probe.bind((host, port))
+        except socket.gaierror as err:
+            raise ValueError(f"--host {host!r}: not an address of this machine ({err.strerror})") from None
         except OSError as err:
             raise ValueError(
                 f"cannot listen on {host}:{port}: {err.strerror} (another server on that port? choose --port)"

@@ -256,7 +256,7 @@ def _check(report: ValidationReport, record: Any, where: str, default_id: str) -
     report.problems.extend(problems)
     report.dialogues += not problems
     if dialogue is not None and not problems:
-        report.read.append((where.split(" (", 1)[0], dialogue))
+        report.read.append((where.rsplit(" (dialogue ", 1)[0], dialogue))  # "file:line"; a name may hold " ("
 
 
 def validate_file(path: Path | str) -> ValidationReport:

@@ -108,7 +108,9 @@ def dry_run(
         if calibrate:
             err.print("calibrating: timing a few training steps per model setting ...")
         measured = measured_costs(out_dir / "runs")  # what finished runs of these settings took
-        estimate = estimate_grid([p.run for p in plan.todo], jobs, calibrated=calibrate, measured=measured)
+        estimate = estimate_grid(
+            [p.run for p in plan.todo], jobs, calibrated=calibrate, measured=measured, prepared=plan.prepared
+        )
     summary = summarize_plan(plan, estimate)
     out.print(plan_table(summary, f"grid {escape(str(out_dir))}: {len(plan.runs)} runs"))
     for setting, text in summary.legend.items():

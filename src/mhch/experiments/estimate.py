@@ -41,7 +41,7 @@ from mhch.experiments.progress import format_duration
 from mhch.training.config import RunConfig
 
 if TYPE_CHECKING:
-    from mhch.training.data import PreparedData
+    from mhch.training.data import PreparedCache, PreparedData
 
 # Seconds per training step at the default dims, per model family, and the batch size they were
 # measured at (cost is taken as proportional to the batch size): CPU seconds of a fold-0 epoch
@@ -57,7 +57,7 @@ STARTUP_SECONDS = 4.0  # per run: data preparation, model construction, worker s
 CALIBRATION_STEPS = 2  # timed steps after one warm-up step
 # gensim word2vec (one worker, 200 dims) in token-passes per second: the runs' own records
 # (meta.json word_vectors.record.seconds) on Makeup2 fold 0 with 2 grid workers busy gave
-# 0.57-0.76 million (91k tokens x 50 passes in 6.2 s; 630k x 5 in 5.1-6.6 s)
+# 0.48-0.74 million (91k tokens x 50 passes in 6.2 s; 630k x 5 in 5.1-6.6 s)
 WORD2VEC_TOKENS_PER_SECOND = 600_000.0
 
 
@@ -202,7 +202,9 @@ def table_cost(config: RunConfig) -> UnitCost | None:
     )
 
 
-def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCost, SplitSizes]:
+def calibrate(
+    config: RunConfig, steps: int = CALIBRATION_STEPS, prepared: PreparedCache | None = None
+) -> tuple[UnitCost, SplitSizes]:
     """Time ``steps`` real training steps (after one warm-up step) and the evaluation of a
     few validation dialogues, in this process with one torch thread (CPU time)."""
     import torch
@@ -210,14 +212,15 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     from mhch.catalog import build_model
     from mhch.data.batching import iterate_batches
     from mhch.evaluation.evaluate import evaluate
-    from mhch.training.data import prepare_data
+    from mhch.training.data import PreparedCache
 
     config = config.resolved()
+    prepared = prepared if prepared is not None else PreparedCache()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         torch.manual_seed(config.seed)
-        data = prepare_data(config)
+        data = prepared.get(config)
         model, _ = build_model(config.model, config.model_params, data.data_info)
         truncation = model.truncation
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr or 1e-3)
@@ -242,7 +245,7 @@ def calibrate(config: RunConfig, steps: int = CALIBRATION_STEPS) -> tuple[UnitCo
     finally:
         torch.set_num_threads(threads)
     step = sum(times) / len(times) if times else 0.0
-    return UnitCost(step, eval_seconds, *pretraining), _sizes(config, data)
+    return UnitCost(step, eval_seconds, *pretraining), _sizes(config, data, {})
 
 
 def _calibrate_pretraining(
@@ -281,24 +284,32 @@ def _calibrate_pretraining(
     return total_steps * sum(times) / len(times), total_steps
 
 
-def split_sizes(config: RunConfig) -> SplitSizes:
-    from mhch.training.data import prepare_data
+def split_sizes(config: RunConfig, prepared: PreparedCache | None = None) -> SplitSizes:
+    from mhch.training.data import PreparedCache
 
-    return _sizes(config, prepare_data(config))
+    return _sizes(config, (prepared if prepared is not None else PreparedCache()).get(config), {})
 
 
-def _sizes(config: RunConfig, data: PreparedData) -> SplitSizes:
+def vectors_key(config: RunConfig) -> tuple[object, ...]:
+    """What decides a run's own word2vec corpus and passes, besides its split."""
+    from mhch.training.word_vectors import model_embedding_dim
+
+    has_table = model_embedding_dim(config.model, config.model_params) is not None
+    return (has_table, config.word_vectors, config.word2vec_extra_text, config.word2vec_epochs)
+
+
+def _sizes(config: RunConfig, data: PreparedData, token_passes: dict[tuple[object, ...], int]) -> SplitSizes:
+    """The run's split sizes and word2vec work; ``token_passes`` caches the latter by split and
+    :func:`vectors_key` (reading the extra text costs seconds)."""
+    from mhch.training.data import split_key
     from mhch.training.word_vectors import plan_word_vectors
 
-    plan = plan_word_vectors(config, data)
-    passes = plan.params.epochs if plan.params is not None else 0
+    key = (split_key(config), vectors_key(config))
+    if key not in token_passes:
+        plan = plan_word_vectors(config, data)
+        token_passes[key] = 0 if plan.params is None else plan.params.epochs * plan.corpus_tokens(data)
     split = data.split
-    return SplitSizes(
-        len(data.training_dialogues),
-        len(split.validation),
-        len(split.test),
-        passes * plan.corpus_tokens(data),
-    )
+    return SplitSizes(len(data.training_dialogues), len(split.validation), len(split.test), token_passes[key])
 
 
 def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[int, int, float]:
@@ -329,27 +340,24 @@ def estimate_grid(
     *,
     calibrated: bool = True,
     measured: MeasuredCosts | None = None,
+    prepared: PreparedCache | None = None,
 ) -> GridEstimate:
     """Cost of ``runs`` (pass only the runs still to do) on ``jobs`` workers; ``measured``
-    (:func:`measured_costs`) wins over calibration and the table where it has the setting."""
+    (:func:`measured_costs`) wins over calibration and the table where it has the setting.
+    ``prepared`` shares the prepared splits with the caller (the grid's preflight)."""
+    from mhch.training.data import PreparedCache, split_key
+
+    prepared = prepared if prepared is not None else PreparedCache()
     costs: dict[str, UnitCost] = {}
     sizes: dict[tuple[object, ...], SplitSizes] = {}
+    token_passes: dict[tuple[object, ...], int] = {}
     notes: list[str] = []
     word2vec_noted: set[tuple[object, ...]] = set()
     out: list[RunEstimate] = []
     from_runs = 0
     for run in runs:
         config = run.config.resolved()
-        size_key = (
-            config.data,
-            config.fold,
-            config.n_folds,
-            config.extra_train,
-            config.model,
-            config.word_vectors,
-            config.word2vec_extra_text,
-            config.word2vec_epochs,
-        )
+        size_key = (split_key(config), vectors_key(config))
         key = _cost_key(config)
         hit = None if measured is None or key in costs else measured.lookup(config)
         if hit is not None:
@@ -367,7 +375,7 @@ def estimate_grid(
             )
         if key not in costs:
             if calibrated:
-                costs[key], sizes[size_key] = calibrate(config)
+                costs[key], sizes[size_key] = calibrate(config, prepared=prepared)
             else:
                 cost = table_cost(config)
                 if cost is None:
@@ -385,13 +393,13 @@ def estimate_grid(
                     f"{format_duration(costs[key].pretraining_seconds)} per run"
                 )
         if size_key not in sizes:
-            sizes[size_key] = split_sizes(config)
-        token_passes = sizes[size_key].word2vec_token_passes
-        if size_key not in word2vec_noted and token_passes:
-            word2vec_noted.add(size_key)
+            sizes[size_key] = _sizes(config, prepared.get(config), token_passes)
+        passes = sizes[size_key].word2vec_token_passes
+        if (config.model, config.data) not in word2vec_noted and passes:
+            word2vec_noted.add((config.model, config.data))
             notes.append(
-                f"{config.model} on {config.data}: trains its own word2vec ({token_passes:,} token-passes), "
-                f"about {format_duration(token_passes / WORD2VEC_TOKENS_PER_SECOND)} per run"
+                f"{config.model} on {config.data}: trains its own word2vec ({passes:,} token-passes on fold "
+                f"{config.fold}), about {format_duration(passes / WORD2VEC_TOKENS_PER_SECOND)} per run"
             )
         epochs, steps, seconds = run_seconds(config, costs[key], sizes[size_key])
         out.append(RunEstimate(run=run, epochs=epochs, steps_per_epoch=steps, seconds=seconds))

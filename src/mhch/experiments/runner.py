@@ -15,7 +15,8 @@ from mhch.experiments.grid import Expansion, GridError, GridRun, GridSpec, expan
 from mhch.experiments.progress import GridProgress
 from mhch.experiments.records import RUNS_DIR
 from mhch.experiments.report import ReportResult, build_report
-from mhch.training.rundir import EPOCHS, is_complete
+from mhch.training.data import PreparedCache, split_key
+from mhch.training.rundir import EPOCHS, META, is_complete
 
 
 @dataclass
@@ -30,6 +31,8 @@ class Plan:
     expansion: Expansion
     runs: list[PlannedRun]
     source: str = "<grid>"  # the grid file or profile, for messages
+    # each split prepared once, shared by the preflight and the dry run's estimate
+    prepared: PreparedCache = field(default_factory=PreparedCache)
 
     @property
     def todo(self) -> list[PlannedRun]:
@@ -67,18 +70,23 @@ def plan_grid(spec: GridSpec, out_dir: Path, *, data_dir: str | None = None) -> 
 
 
 def preflight(plan: Plan) -> None:
-    """Build the model of every setting still to run against its data, once per setting, and
-    fail with every cell that cannot start (labels the model needs that the data lack, vectors
-    of another width, epochs that are all pretraining) before any run trains; a grid otherwise
-    trains the cells that can and fails the others one at a time, hours in."""
-    import dataclasses
+    """Fail with every cell that cannot start, before any run trains; a grid otherwise trains
+    the cells that can and fails the others one at a time, hours in:
 
-    from mhch.training.data import PreparedData, prepare_data
+    - the model of every setting still to run, built once against its data (labels the model
+      needs that the data lack, vectors of another width, epochs that are all pretraining);
+    - every run directory already there (complete or partial) must have trained on the data
+      the grid reads now: a complete run on an edited file would be reported beside new ones.
+    The prepared splits stay in ``plan.prepared`` for the dry run's estimate."""
+    import dataclasses
+    import json
+
+    from mhch.data.registry import load_dataset
     from mhch.training.trainer import build_run_model
     from mhch.training.word_vectors import SOURCE_WORD2VEC, plan_word_vectors
 
-    prepared: dict[tuple[object, ...], PreparedData | str] = {}
     checked: set[str] = set()
+    unreadable: dict[tuple[object, ...], str] = {}
     problems: list[str] = []
     for planned in plan.todo:
         config = planned.run.config.resolved()
@@ -87,32 +95,51 @@ def preflight(plan: Plan) -> None:
         if setting in checked:
             continue
         checked.add(setting)
-        data_key = (config.data, config.data_dir, config.n_folds, repr(sorted((config.text or {}).items())),
-                    config.extra_train, config.extra_train_labels)  # fmt: skip
-        if data_key not in prepared:
-            try:
-                prepared[data_key] = prepare_data(config)
-            except ValueError as err:
-                prepared[data_key] = str(err)
-        data = prepared[data_key]
-        where = f"{config.model} on {config.data}"
-        if isinstance(data, str):
-            problems.append(f"{where}: {data}")
+        params = ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(config.model_params.items()))
+        where = f"{config.model}{f' ({params})' if params else ''} on {config.data}"
+        key = split_key(config)
+        try:
+            if key in unreadable:
+                raise ValueError(unreadable[key])
+            data = plan.prepared.get(config)
+        except (ValueError, OSError) as err:  # bad or missing data (MissingDataError is an OSError)
+            unreadable[key] = str(err)
+            problems.append(f"{where}: {err}")
             continue
         try:
-            if (
-                plan_word_vectors(config, data).source == SOURCE_WORD2VEC
-            ):  # the run trains its own, of its width
-                data = dataclasses.replace(
-                    data, data_info=dataclasses.replace(data.data_info, embeddings=None)
-                )
+            if plan_word_vectors(config, data).source == SOURCE_WORD2VEC:  # its own vectors, of its width
+                info = dataclasses.replace(data.data_info, embeddings=None)
+                data = dataclasses.replace(data, data_info=info)
             build_run_model(config, data)
         except ValueError as err:
             problems.append(f"{where}: {err}")
+    fingerprints: dict[tuple[str, str | None], str] = {}
+    for planned in plan.runs:
+        meta_path = planned.run_dir / META
+        if not meta_path.exists():
+            continue
+        try:
+            saved = json.loads(meta_path.read_text(encoding="utf-8")).get("data_fingerprint")
+        except (OSError, ValueError):
+            continue  # the run itself reports an unreadable meta.json when it resumes
+        config = planned.run.config
+        source = (config.data, config.data_dir)
+        if source not in fingerprints:
+            try:
+                fingerprints[source] = load_dataset(config.data, data_dir=config.data_dir).fingerprint
+            except (ValueError, OSError):
+                continue  # a missing dataset was reported above (or its runs are all complete)
+        if saved is not None and saved != fingerprints[source]:
+            problems.append(
+                f"{planned.run_dir.name}: its {planned.status} run trained on other data than {config.data} "
+                f"holds now (fingerprint {saved[:12]} -> {fingerprints[source][:12]}); move it away or use "
+                "another --out"
+            )
     if problems:
-        listed = "\n  ".join(dict.fromkeys(problems))
+        unique = list(dict.fromkeys(problems))
+        listed = "\n  ".join(unique)
         raise GridError(
-            f"{plan.source}: {len(problems)} setting(s) cannot start, nothing was run:\n  {listed}"
+            f"{plan.source}: {len(unique)} setting(s) or run(s) cannot start, nothing was run:\n  {listed}"
         )
 
 
@@ -138,15 +165,20 @@ INVOCATIONS = "reproduce-log.jsonl"  # OUT/: one line per `mhch reproduce` that 
 
 
 def record_invocation(
-    out_dir: Path, spec: GridSpec, result: ReproduceResult, options: dict[str, Any], started: str
+    out_dir: Path,
+    spec: GridSpec,
+    result: ReproduceResult,
+    options: dict[str, Any],
+    started: str,
+    code: str,
 ) -> None:
     """Append to OUT/reproduce-log.jsonl what this call was asked (its options, and the grid as
     read and narrowed), the code it ran, and how each run it ran ended: the grid file may change
-    or be lost, and a failed cell leaves no metrics to be reported from."""
+    or be lost, and a failed cell leaves no metrics to be reported from. ``code`` is
+    :func:`mhch.training.rundir.code_version` taken when the call started."""
     from datetime import UTC, datetime
 
     from mhch.atomic import append_json_line
-    from mhch.training.rundir import code_version
 
     record = {
         "started": started,
@@ -154,7 +186,7 @@ def record_invocation(
         "options": options,
         "grid_source": spec.source,
         "grid": spec.model_dump(mode="json", exclude={"source"}),
-        "code_version": code_version(),
+        "code_version": code,  # as the call started: commits during a long grid are not its code
         "runs": len(result.plan.runs),
         "already_complete": len(result.plan.complete),
         "ran": [

@@ -7,30 +7,47 @@ that changes the result belongs here and nothing else does.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
+import numpy as np
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictInt,
+    field_validator,
+    model_validator,
+)
 
 from mhch.catalog import TrainingDefaults, get_spec
 from mhch.text.word2vec import Word2VecParams
 
 
+def _numpy_int(value: Any) -> Any:
+    return int(value) if isinstance(value, np.integer) else value
+
+
+# A count: JSON/TOML true is not 1 epoch, and "3" or 3.0 are typos, not counts; a numpy integer
+# (seeds from np.arange) is one.
+Count = Annotated[StrictInt, BeforeValidator(_numpy_int)]
+
+
 class RunConfig(BaseModel):
-    # Counts are StrictInt: JSON/TOML true is not 1 epoch, and "3" or 3.0 are typos, not counts.
     model_config = ConfigDict(extra="forbid")
 
     model: str  # registry name: dami, rssn, logreg, cem-rssn-u, ...
     model_params: dict[str, Any] = Field(default_factory=dict)  # validated by the model's own config class
     data: str  # registry dataset name, or a path to a .json/.jsonl dialogue file
     data_dir: str | None = None  # where registry datasets live (else $MHCH_DATA_DIR)
-    fold: StrictInt = 0  # public-subset fold (ignored with an original split)
-    n_folds: StrictInt = 5
-    seed: StrictInt = 0
-    epochs: StrictInt | None = None  # None = the model's documented default (TrainingDefaults)
-    batch_size: StrictInt | None = None
+    fold: Count = 0  # public-subset fold (ignored with an original split)
+    n_folds: Count = 5
+    seed: Count = 0
+    epochs: Count | None = None  # None = the model's documented default (TrainingDefaults)
+    batch_size: Count | None = None
     lr: float | None = None
     weight_decay: float | None = None
-    max_steps_per_epoch: StrictInt | None = None  # tiny runs (tests, quick profile)
+    max_steps_per_epoch: Count | None = None  # tiny runs (tests, quick profile)
     threshold: float = 0.5
     # Weight of transferable utterances in the handoff loss (> 0), for corpora where transfers
     # are rare; None (the default) keeps the papers' unweighted loss.
@@ -56,7 +73,7 @@ class RunConfig(BaseModel):
     # Passes of word2vec over its corpus (with word_vectors "word2vec" / "word2vec-only"); None =
     # gensim's 5, which suits large corpora: on a few hundred dialogues most rows stay near their
     # tiny initial values (docs/data.md §10).
-    word2vec_epochs: StrictInt | None = None
+    word2vec_epochs: Count | None = None
     device: str = "cpu"
 
     @field_validator("word2vec_epochs")

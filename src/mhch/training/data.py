@@ -7,6 +7,7 @@ built on the training part only; the vocabulary is returned so the run can save 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -142,6 +143,27 @@ def prepare_data(config: RunConfig) -> PreparedData:
     return replace(prepared, data_info=info, extra=extra)
 
 
+def split_key(config: RunConfig) -> tuple[object, ...]:
+    """What :func:`prepare_data` reads from a config: equal keys give equal prepared data."""
+    text = tuple(sorted((config.text or {}).items()))
+    return (config.data, config.data_dir, config.fold, config.n_folds, repr(text), config.extra_train,
+            config.extra_train_labels)  # fmt: skip
+
+
+class PreparedCache:
+    """:func:`prepare_data` once per distinct split (:func:`split_key`): planning a grid reads
+    each dataset and fold once, however many models and settings run on it."""
+
+    def __init__(self) -> None:
+        self._prepared: dict[tuple[object, ...], PreparedData] = {}
+
+    def get(self, config: RunConfig) -> PreparedData:
+        key = split_key(config)
+        if key not in self._prepared:
+            self._prepared[key] = prepare_data(config)
+        return self._prepared[key]
+
+
 def prepare_split(
     data: str, data_dir: str | None, fold: int, n_folds: int, text: dict[str, Any] | None = None
 ) -> PreparedData:
@@ -183,6 +205,12 @@ def prepare_split(
 SPLIT_PARTS = ("train", "validation", "test")
 
 
+def _same_file(a: str, b: str) -> bool:
+    """Whether two --data values name one dialogue file (./logs.jsonl and logs.jsonl)."""
+    pa, pb = Path(a).expanduser(), Path(b).expanduser()
+    return pa.is_file() and pb.is_file() and pa.resolve() == pb.resolve()
+
+
 def split_part_for_run(
     config: RunConfig,
     vocab: Any | None,
@@ -206,7 +234,7 @@ def split_part_for_run(
     dataset = load_dataset(
         data or config.data, data_dir=data_dir if data_dir is not None else config.data_dir
     )
-    own_data = data is None or data == config.data
+    own_data = data is None or data == config.data or _same_file(data, config.data)
     if own_data and trained_fingerprint is not None and dataset.fingerprint != trained_fingerprint:
         raise ValueError(
             f"{data or config.data}: the data changed since the run trained on it (fingerprint "

@@ -172,7 +172,10 @@ def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
     saved = read_json(meta_path, "run metadata").get("data_fingerprint") if meta_path.exists() else None
     if saved is None:
         return
-    current = load_dataset(config.data, data_dir=config.data_dir).fingerprint
+    try:
+        current = load_dataset(config.data, data_dir=config.data_dir).fingerprint
+    except OSError:  # the data is not here (another machine, a moved file): nothing to compare
+        return
     if current != saved:
         raise RunConfigMismatch(
             f"{run_dir}: the data changed since this run finished (fingerprint {saved[:12]} -> "
