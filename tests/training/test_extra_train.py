@@ -210,3 +210,20 @@ def test_a_run_refuses_to_resume_when_the_extra_data_changed(corpus: Path, tmp_p
     (run_dir / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(RunConfigMismatch, match="extra training data changed"):
         train_run(config, run_dir, progress=False)
+
+
+def test_a_finished_run_refuses_extra_data_that_changed_since(corpus: Path, tmp_path: Path) -> None:
+    """Training a finished run again handed back its metrics whatever the extra data now holds."""
+    from mhch.training.trainer import RunConfigMismatch
+
+    run_dir = tmp_path / "run"
+    config = _config(corpus, max_steps_per_epoch=1)
+    first = train_run(config, run_dir, progress=False)
+    assert train_run(config, run_dir, progress=False) == first  # unchanged: its metrics, as they are
+    meta = json.loads((run_dir / "meta.json").read_text())
+    meta["extra_train"]["fingerprint"] = "0" * 64  # as if ssa-makeup-train had changed since
+    (run_dir / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(
+        RunConfigMismatch, match=r"extra training data \(ssa-makeup-train\) changed since this run finished"
+    ):
+        train_run(config, run_dir, progress=False)

@@ -458,7 +458,9 @@ def test_a_finished_run_refuses_data_that_changed_since(tmp_path: Path) -> None:
     assert train_run(_config(data, epochs=1), run_dir, progress=False) == first  # unchanged: returned as is
     assert api.evaluate(run_dir)["f1"] == pytest.approx(first["f1"])
     write_jsonl(make_dialogues(42, seed=0), data)  # two more dialogues
-    with pytest.raises(RunConfigMismatch, match=r"data changed since this run finished.*another --out"):
+    with pytest.raises(
+        RunConfigMismatch, match=r"the data \(.*\) changed since this run finished.*another --out"
+    ):
         train_run(_config(data, epochs=1), run_dir, progress=False)
     for part in ("test", "validation"):
         with pytest.raises(ValueError, match=rf"data changed since the run trained on it.*its {part} part"):

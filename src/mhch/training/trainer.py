@@ -164,24 +164,32 @@ def _check_saved_identity(run_dir: Path, config: RunConfig) -> None:
 
 
 def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
-    """A finished run's metrics answer for the data it trained on: if that file changed since,
-    training "again" must not hand back the old metrics as if they were of the new data."""
+    """A finished run's metrics answer for the data it trained on (its dataset, extra training
+    dialogues and word2vec extra text): if one changed since, training "again" must not hand
+    back the old metrics as if they were of the new data."""
     from mhch.data.registry import load_dataset
 
     meta_path = run_dir / META
-    saved = read_json(meta_path, "run metadata").get("data_fingerprint") if meta_path.exists() else None
-    if saved is None:
-        return
-    try:
-        current = load_dataset(config.data, data_dir=config.data_dir).fingerprint
-    except OSError:  # the data is not here (another machine, a moved file): nothing to compare
-        return
-    if current != saved:
-        raise RunConfigMismatch(
-            f"{run_dir}: the data changed since this run finished (fingerprint {saved[:12]} -> "
-            f"{current[:12]}), so its metrics are of the old data; train into another --out directory "
-            "(or delete this run directory) to train on the new data"
-        )
+    meta = read_json(meta_path, "run metadata") if meta_path.exists() else {}
+    record = ((meta.get("word_vectors") or {}).get("record") or {}).get("extra_text") or {}
+    inputs = (  # (what, dataset name, its fingerprint when the run trained)
+        ("data", config.data, meta.get("data_fingerprint")),
+        ("extra training data", config.extra_train, (meta.get("extra_train") or {}).get("fingerprint")),
+        ("word2vec extra text", config.word2vec_extra_text, record.get("fingerprint")),
+    )
+    for what, name, saved in inputs:
+        if name is None or saved is None:
+            continue
+        try:
+            current = load_dataset(name, data_dir=config.data_dir).fingerprint
+        except OSError:  # not here (another machine, a moved file): nothing to compare
+            continue
+        if current != saved:
+            raise RunConfigMismatch(
+                f"{run_dir}: the {what} ({name}) changed since this run finished (fingerprint {saved[:12]} "
+                f"-> {current[:12]}), so its metrics are of the old data; train into another --out directory "
+                "(or delete this run directory) to train on the new data"
+            )
 
 
 def label_counts(dialogues: Sequence[Dialogue]) -> dict[str, int]:
