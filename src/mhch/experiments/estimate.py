@@ -284,10 +284,10 @@ def _calibrate_pretraining(
     return total_steps * sum(times) / len(times), total_steps
 
 
-def split_sizes(config: RunConfig, prepared: PreparedCache | None = None) -> SplitSizes:
-    from mhch.training.data import PreparedCache
+def split_sizes(config: RunConfig) -> SplitSizes:
+    from mhch.training.data import prepare_data
 
-    return _sizes(config, (prepared if prepared is not None else PreparedCache()).get(config), {})
+    return _sizes(config, prepare_data(config), {})
 
 
 def vectors_key(config: RunConfig) -> tuple[object, ...]:
