@@ -227,3 +227,34 @@ def test_a_finished_run_refuses_extra_data_that_changed_since(corpus: Path, tmp_
         RunConfigMismatch, match=r"extra training data \(ssa-makeup-train\) changed since this run finished"
     ):
         train_run(config, run_dir, progress=False)
+
+
+def test_a_grid_refuses_a_run_whose_extra_data_changed_since(corpus: Path, tmp_path: Path) -> None:
+    """The grid's preflight compared only the base data's fingerprint: a run made with other extra
+    dialogues failed hours in (or, complete, was reported beside new ones)."""
+    from typer.testing import CliRunner
+
+    from mhch.cli.main import app
+
+    params = "\n".join(f"{k} = {v}" for k, v in TINY_RSSN.items())
+    grid = tmp_path / "grid.toml"
+    grid.write_text(
+        '[grid]\nname = "x"\ndatasets = ["makeup2"]\nmodels = ["rssn"]\nfolds = [0]\nseeds = [0]\n\n'
+        "[overrides]\nepochs = 1\nbatch_size = 8\nmax_steps_per_epoch = 1\n"
+        'extra_train = "ssa-makeup-train"\n\n'
+        f"[params.rssn]\n{params}\n",
+        encoding="utf-8",
+    )
+    args = ["reproduce", "--grid", str(grid), "--out", str(tmp_path / "o"), "--jobs", "1"]
+    args += ["--data-dir", str(corpus)]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    (run_dir,) = (tmp_path / "o" / "runs").iterdir()
+    meta = json.loads((run_dir / "meta.json").read_text())
+    meta["extra_train"]["fingerprint"] = "0" * 64  # as if ssa-makeup-train had changed since
+    (run_dir / "meta.json").write_text(json.dumps(meta))
+    result = CliRunner().invoke(app, [*args, "--dry-run", "--no-calibrate"])
+    assert result.exit_code == 2, result.output
+    assert f"{run_dir.name}: its complete run trained on other extra training data than ssa-makeup-train" in (
+        result.output
+    )

@@ -76,13 +76,14 @@ def preflight(plan: Plan) -> None:
     - the model of every setting still to run, built once against its data (labels the model
       needs that the data lack, vectors of another width, epochs that are all pretraining);
     - every run directory already there (complete or partial) must have trained on the data
-      the grid reads now: a complete run on an edited file would be reported beside new ones.
+      the grid reads now (its dataset, extra training dialogues and word2vec extra text): a
+      complete run on an edited file would be reported beside new ones.
     The prepared splits stay in ``plan.prepared`` for the dry run's estimate."""
     import dataclasses
     import json
 
     from mhch.data.registry import load_dataset
-    from mhch.training.trainer import build_run_model
+    from mhch.training.trainer import build_run_model, recorded_inputs
     from mhch.training.word_vectors import SOURCE_WORD2VEC, plan_word_vectors
 
     checked: set[str] = set()
@@ -113,28 +114,32 @@ def preflight(plan: Plan) -> None:
             build_run_model(config, data)
         except ValueError as err:
             problems.append(f"{where}: {err}")
-    fingerprints: dict[tuple[str, str | None], str] = {}
+    fingerprints: dict[tuple[str, str | None], str | None] = {}
     for planned in plan.runs:
         meta_path = planned.run_dir / META
         if not meta_path.exists():
             continue
         try:
-            saved = json.loads(meta_path.read_text(encoding="utf-8")).get("data_fingerprint")
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue  # the run itself reports an unreadable meta.json when it resumes
+        if not isinstance(meta, dict):
+            continue
         config = planned.run.config
-        source = (config.data, config.data_dir)
-        if source not in fingerprints:
-            try:
-                fingerprints[source] = load_dataset(config.data, data_dir=config.data_dir).fingerprint
-            except (ValueError, OSError):
-                continue  # a missing dataset was reported above (or its runs are all complete)
-        if saved is not None and saved != fingerprints[source]:
-            problems.append(
-                f"{planned.run_dir.name}: its {planned.status} run trained on other data than {config.data} "
-                f"holds now (fingerprint {saved[:12]} -> {fingerprints[source][:12]}); move it away or use "
-                "another --out"
-            )
+        for what, name, saved in recorded_inputs(config, meta):
+            source = (name, config.data_dir)
+            if source not in fingerprints:
+                try:
+                    fingerprints[source] = load_dataset(name, data_dir=config.data_dir).fingerprint
+                except (ValueError, OSError):
+                    fingerprints[source] = None  # missing: reported above (or its runs are all complete)
+            current = fingerprints[source]
+            if current is not None and saved != current:
+                problems.append(
+                    f"{planned.run_dir.name}: its {planned.status} run trained on other {what} than {name} "
+                    f"holds now (fingerprint {saved[:12]} -> {current[:12]}); move it away or use another "
+                    "--out"
+                )
     if problems:
         unique = list(dict.fromkeys(problems))
         listed = "\n  ".join(unique)

@@ -163,6 +163,18 @@ def _check_saved_identity(run_dir: Path, config: RunConfig) -> None:
             )
 
 
+def recorded_inputs(config: RunConfig, meta: dict[str, Any]) -> list[tuple[str, str, str]]:
+    """(what, dataset name, its fingerprint when the run trained) of every input dataset a run's
+    meta.json records: its data, extra training dialogues and word2vec extra text."""
+    record = ((meta.get("word_vectors") or {}).get("record") or {}).get("extra_text") or {}
+    inputs = (
+        ("data", config.data, meta.get("data_fingerprint")),
+        ("extra training data", config.extra_train, (meta.get("extra_train") or {}).get("fingerprint")),
+        ("word2vec extra text", config.word2vec_extra_text, record.get("fingerprint")),
+    )
+    return [(what, name, saved) for what, name, saved in inputs if name and isinstance(saved, str)]
+
+
 def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
     """A finished run's metrics answer for the data it trained on (its dataset, extra training
     dialogues and word2vec extra text): if one changed since, training "again" must not hand
@@ -171,15 +183,7 @@ def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
 
     meta_path = run_dir / META
     meta = read_json(meta_path, "run metadata") if meta_path.exists() else {}
-    record = ((meta.get("word_vectors") or {}).get("record") or {}).get("extra_text") or {}
-    inputs = (  # (what, dataset name, its fingerprint when the run trained)
-        ("data", config.data, meta.get("data_fingerprint")),
-        ("extra training data", config.extra_train, (meta.get("extra_train") or {}).get("fingerprint")),
-        ("word2vec extra text", config.word2vec_extra_text, record.get("fingerprint")),
-    )
-    for what, name, saved in inputs:
-        if name is None or saved is None:
-            continue
+    for what, name, saved in recorded_inputs(config, meta):
         try:
             current = load_dataset(name, data_dir=config.data_dir).fingerprint
         except OSError:  # not here (another machine, a moved file): nothing to compare
