@@ -21,6 +21,11 @@ RUNS = {
     "cem-reset_s0.jsonl": "CEM-DAMI(C) + reset_optimizer_at_switch",
     "cem-nll01_s0.jsonl": "CEM-DAMI(C) + pretrain_nll_weight=0.1",
 }
+# second seeds: in the table, not the figure (the figure is seed 0)
+TABLE_ONLY = {
+    "cem-dami-c_s1.jsonl": "CEM-DAMI(C), paper preset, seed 1",
+    "cem-nll01_s1.jsonl": "CEM-DAMI(C) + pretrain_nll_weight=0.1, seed 1",
+}
 
 
 def main() -> None:
@@ -49,6 +54,11 @@ def main() -> None:
     fig.suptitle("Clothing fold 0, seed 0, batch 32")
     fig.tight_layout()
     fig.savefig(folder / "cem_dami_collapse.png", dpi=110)
+    for name, label in TABLE_ONLY.items():
+        path = folder / name
+        if path.exists():
+            rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+            table.append(summary_row(label, rows))
     print("\n".join(table))
 
 

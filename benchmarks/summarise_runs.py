@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -93,10 +94,13 @@ def _causality(meta: dict) -> str:
 
 
 def load(outs: list[str], folds: set[int] | None = None) -> dict[Key, dict[tuple[int, int], dict]]:
-    """The complete runs under each OUT/runs/ (of ``folds`` only, if given), grouped by setting."""
+    """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/), of ``folds``
+    only if given, grouped by setting."""
     groups: dict[Key, dict[tuple[int, int], dict]] = defaultdict(dict)
     for out in outs:
-        for run in sorted((Path(out) / "runs").iterdir()):
+        # OUT/runs/<run> as `mhch reproduce` writes it, or a folder of `mhch train` run directories
+        root = Path(out) / "runs" if (Path(out) / "runs").is_dir() else Path(out)
+        for run in sorted(root.iterdir()):
             if not (run / "metrics.json").exists():
                 continue
             config = json.loads((run / "config.json").read_text())
@@ -204,6 +208,11 @@ def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vec
     return lines
 
 
+def _field_count(params: str) -> int:
+    """How many non-default fields a :func:`setting_label` names (JSON values hold no ``, name=``)."""
+    return 0 if params == "-" else len(re.findall(r"(?:^|, )\w+=", params))
+
+
 def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, data: str) -> list[str]:
     """Our rows beside the paper's for one dataset of Table 1 or 3, with the F1 ranks on both sides."""
     table = {1: TABLE1, 3: TABLE3}[number]
@@ -241,9 +250,11 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
             row += [cell, "–" if value is None else f"{value:.1f}"]
         lines.append("| " + " | ".join(row) + " |")
     # one row per model for the correlation (a model run in two settings would count twice)
-    # (default params first, then the plain data: a model run with extra data keeps its plain row)
+    # The documented setting stands for its model: fewest non-default fields first (a baseline's
+    # default mode before mode="causal", the documented lr before a rerun's), then the plain data (a
+    # model run with extra data keeps its plain row), then the label, so no hash decides.
     per_model: dict[str, tuple] = {}
-    for r in sorted(with_paper, key=lambda r: (r[1] != "-", r[8] != data)):
+    for r in sorted(with_paper, key=lambda r: (_field_count(r[1]), r[8] != data, r[1])):
         per_model.setdefault(r[0], r)
     if len(per_model) >= 3:
         ours_f1 = [r[5][0] for r in per_model.values()]

@@ -5,7 +5,8 @@ much is where its probabilities sit.
     python benchmarks/tuned_threshold.py docs/results/table3-makeup2 --weights runs/lfl/runs
 
 For every run record under DIR/runs/ whose trained weights are in WEIGHTS/<run name>/ (the
-directory `mhch train` / `mhch reproduce` wrote; records without weights are listed and skipped),
+directory `mhch train` / `mhch reproduce` wrote; records without weights are listed and skipped,
+unless DIR/tuned-threshold.json already holds them: without any weights the table rebuilds from it),
 it loads the selected weights, predicts the validation and test parts of the run's own split,
 chooses the F1-best threshold on validation (``choose_threshold``, what ``mhch threshold RUN
 --target f1`` records) and computes the test metrics at that threshold. Nothing is written into
@@ -80,12 +81,12 @@ def main() -> None:
     for record in sorted((args.records / "runs").iterdir()):
         if not (record / "metrics.json").exists():
             continue
+        if record.name in done:  # before the weights: a checkout without them rebuilds the table
+            results[record.name] = done[record.name]
+            continue
         weights = args.weights / record.name
         if not (weights / "best.safetensors").exists():
             print(f"skipped {record.name}: no weights under {weights}")
-            continue
-        if record.name in done:
-            results[record.name] = done[record.name]
             continue
         config = json.loads((record / "config.json").read_text())
         at_half = json.loads((record / "metrics.json").read_text())

@@ -134,3 +134,36 @@ def test_the_paper_layout_tells_settings_apart_by_data_and_vectors(
     lines = summarise.paper_table(summarise.load([str(tmp_path)]), 3, "makeup2")
     rows = [line.split(" | ") for line in lines[2:] if line.startswith("| RSSN")]
     assert sorted(r[3] for r in rows) == ["w2v", "w2v+ssa-makeup-train text"]
+
+
+@pytest.mark.parametrize("causal_first", [True, False])
+def test_the_rank_correlation_takes_a_models_documented_setting(
+    summarise: ModuleType, tmp_path: Path, causal_first: bool
+) -> None:
+    """A baseline run in its default mode and again with mode="causal" counts once, as its default
+    setting, whichever directory sorts first (the pick once hung on the run directory's name)."""
+    # paper F1 on Clothing: DAMI 67.3 > HAN 58.2 > HRN 57.3
+    settings = [({"slots": 30}, 0.50), ({"mode": "causal", "slots": 30}, 0.30)]
+    if causal_first:
+        settings.reverse()
+    for index, (params, f1) in enumerate(settings):
+        for seed in (0, 1):
+            write_run(tmp_path, "han", "clothing", seed, {"f1": f1}, params={"a": index, **params})
+    for model, f1 in (("dami", 0.55), ("hrn", 0.40)):
+        for seed in (0, 1):
+            write_run(tmp_path, model, "clothing", seed, {"f1": f1})
+    # "a" (in both labels) decides which directory sorts first
+    lines = summarise.paper_table(summarise.load([str(tmp_path)]), 1, "clothing")
+    assert "3 models with a paper number" in lines[-1] and "Kendall tau = 1.00" in lines[-1]
+
+
+def test_a_folder_of_train_run_directories_is_read_without_runs(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """`mhch train --out DIR/name` folders (no runs/ level) summarise like a grid's output."""
+    for seed in (0, 1):
+        write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5})
+    flat = tmp_path / "flat"
+    (tmp_path / "runs").rename(flat)
+    groups = summarise.load([str(flat)])
+    assert [len(runs) for runs in groups.values()] == [2]
