@@ -292,3 +292,23 @@ def test_a_malformed_option_pair_names_its_own_option(tiny_jsonl: Path, tmp_path
     for option in ("--text", "--param"):
         result = runner.invoke(app, [*base, option, "language"])
         assert result.exit_code == 2 and f"{option} expects key=value, got 'language'" in result.output
+
+
+def test_the_default_run_directory_names_a_changed_setting(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without --out, training again with another --lr used the same runs/MODEL-DATA-foldK-seedS and
+    was refused for its config; now the changed setting gets its own directory, named as a grid
+    names it."""
+    from mhch.training.identity import run_id
+
+    monkeypatch.chdir(tmp_path)
+    base = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "1", "--no-progress"]
+    for extra in ([], ["--lr", "0.5"]):
+        result = CliRunner().invoke(app, [*base, *extra])
+        assert result.exit_code == 0, result.output
+    plain = run_id(RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))
+    changed = run_id(RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1, lr=0.5))
+    assert plain != changed and plain.startswith("logreg-tiny-fold0-seed0")
+    assert {p.name for p in (tmp_path / "runs").iterdir()} == {plain, changed}
+    assert all((tmp_path / "runs" / name / "metrics.json").is_file() for name in (plain, changed))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from pydantic import ValidationError
@@ -14,6 +14,9 @@ from rich.console import Console
 from rich.table import Table
 
 from mhch.cli.output import EXIT_INTERRUPTED, fail, split_label_warnings, warn
+
+if TYPE_CHECKING:
+    from mhch.training.config import RunConfig
 
 commands = typer.Typer()  # merged into the `mhch` app by mhch.cli.main
 
@@ -99,8 +102,12 @@ def check_out_file(path: Path, option: str) -> None:
         raise ValueError(f"{option} {path} is a directory; give a file path")
 
 
-def default_out_dir(model: str, data: str, fold: int, seed: int) -> Path:
-    return Path("runs") / f"{model}-{Path(data).stem}-fold{fold}-seed{seed}"
+def default_out_dir(config: RunConfig) -> Path:
+    """runs/ plus the name a grid gives the run (:func:`run_id`): a changed setting trains into a
+    directory of its own instead of being refused by the one its default twin left behind."""
+    from mhch.training.identity import run_id
+
+    return Path("runs") / run_id(config)
 
 
 def _format_value(key: str, value: Any) -> str:
@@ -205,7 +212,9 @@ def train(
     ),
     device: str = typer.Option("cpu", "--device", help="torch device."),
     out: Path | None = typer.Option(
-        None, "--out", help="Run directory (default runs/MODEL-DATA-foldK-seedS)."
+        None,
+        "--out",
+        help="Run directory (default runs/MODEL-DATA-foldK-seedS, plus -HASH of any non-default setting).",
     ),
     no_progress: bool = typer.Option(False, "--no-progress", help="No progress bar."),
 ) -> None:
@@ -239,7 +248,7 @@ def train(
             word2vec_epochs=word2vec_epochs,
             device=device,
         )
-        run_dir = out if out is not None else default_out_dir(model, data, fold, seed)
+        run_dir = out if out is not None else default_out_dir(config)
         from mhch.training.rundir import is_complete
 
         finished_before = is_complete(Path(run_dir))
