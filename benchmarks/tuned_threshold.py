@@ -20,19 +20,16 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 from mhch.atomic import write_json_atomic
 from mhch.evaluation.evaluate import metrics_from_predictions, predict
 from mhch.experiments.paper_numbers import model_label
+from mhch.experiments.summary import setting_label
 from mhch.serving.threshold import choose_threshold
 from mhch.training.data import split_part_for_run
 from mhch.training.rundir import load_run
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from summarise_runs import setting_label  # noqa: E402  (a sibling script, not a package)
 
 METRICS = ("f1", "macro_f1", "gt_1", "ic")
 HEADER = ("F1", "Mac.F1", "GT-I", "IC")
@@ -92,7 +89,7 @@ def main() -> None:
         at_half = json.loads((record / "metrics.json").read_text())
         results[record.name] = {
             "model": config["model"],
-            "setting": setting_label(config),  # summarise_runs' params column
+            "setting": setting_label(config),  # `mhch summarise`'s params column
             "seed": config["seed"],
             "fold": config["fold"],
             "argmax": {k: at_half[k] for k in METRICS},

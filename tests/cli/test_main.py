@@ -110,8 +110,10 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     (root / "grid.toml").write_text("this is = not [toml\n")
     (root / "not-json.jsonl").write_text("{oops\n")
+    (root / "no-runs").mkdir()
     return {
         "root": root,
+        "no_runs": root / "no-runs",
         "good": root / "good.jsonl",
         "run": root / "run",
         "score_high": dialogue_file("score_high.jsonl", score_high),
@@ -160,6 +162,12 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str]]]:
             (["--seeds", "a,b", "--dry-run"], "--seeds takes integers"),
         ],
         "report": [([str(root / "nope")], "no runs/ directory")],
+        "summarise": [
+            ([str(root / "nope")], "nope: no such directory"),
+            ([str(f["no_runs"])], "no complete run"),
+            ([str(root), "--folds", "x"], "--folds takes integers"),
+            ([str(root), "--paper", "2"], "--paper takes 1 or 3"),
+        ],
         "serve": [
             ([run, "--port", "99999"], "Invalid value for '--port'"),
             ([run, "--port", "0"], "Invalid value for '--port'"),

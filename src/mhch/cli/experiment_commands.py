@@ -137,3 +137,48 @@ def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output direc
     _out.print(f"report: {result.path} ({result.n_runs} runs, {len(result.figures)} figures)")
     if result.n_incomplete:
         _out.print(f"{result.n_incomplete} incomplete run(s) left out", highlight=False)
+
+
+@commands.command("summarise")
+def summarise(
+    outs: list[Path] = typer.Argument(..., help="`mhch reproduce` outputs or folders of `mhch train` runs."),
+    reference: str | None = typer.Option(
+        None, "--reference", help="Model to test every other setting against (paired and Welch t-tests)."
+    ),
+    reference_setting: tuple[str, str] | None = typer.Option(
+        None,
+        "--reference-setting",
+        metavar="DATA VECTORS",
+        help="Test every setting against the same model and params at this data and vectors label.",
+    ),
+    folds: list[str] | None = typer.Option(None, "--folds", help="Only these folds, e.g. 0 or 0,1."),
+    paper: int | None = typer.Option(None, "--paper", help="Print the paper's Table 1 or 3 layout instead."),
+    data: str | None = typer.Option(None, "--data", help="The dataset of the --paper table."),
+) -> None:
+    """Mean ± sd of every setting's test metrics (AUC, degenerate runs and selected epochs included)
+    as Markdown, and t-tests against a reference (no training)."""
+    from mhch.experiments.paper_numbers import TABLE1, TABLE3
+    from mhch.experiments.summary import load, paper_table, setting_tests, table, tests
+
+    chosen = _ints(folds, "--folds")
+    if paper is not None and paper not in (1, 3):
+        raise fail(f"--paper takes 1 or 3 (the paper's Tables 1 and 3), got {paper}")
+    try:
+        groups = load([str(o) for o in outs], None if chosen is None else set(chosen))
+    except (ValueError, OSError) as err:
+        raise fail(str(err)) from None
+    if not groups:
+        of_folds = " of those folds" if chosen is not None else ""
+        raise fail(
+            f"{', '.join(map(str, outs))}: no complete run (a run directory with metrics.json){of_folds}"
+        )
+    if paper is not None:
+        layout = {1: TABLE1, 3: TABLE3}[paper]
+        typer.echo("\n".join(paper_table(groups, paper, data or layout.datasets[0])))
+        return
+    lines = table(groups)
+    if reference:
+        lines += ["", *tests(groups, reference)]
+    if reference_setting:
+        lines += ["", *setting_tests(groups, *reference_setting)]
+    typer.echo("\n".join(lines))  # Markdown, exactly (no console markup or wrapping)

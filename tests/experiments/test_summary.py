@@ -1,25 +1,22 @@
-"""benchmarks/summarise_runs.py --paper: our rows beside the paper's, ranked by F1 on both sides."""
+"""mhch.experiments.summary (`mhch summarise`): setting rows, tests against a reference, and the
+paper's layout with our rows beside the paper's, ranked by F1 on both sides."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+from typer.testing import CliRunner
 
+import mhch.experiments.summary
+from mhch.cli.main import app
 from tests.experiments.fake_runs import write_run
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "summarise_runs.py"
 
 
 @pytest.fixture(scope="module")
 def summarise() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("summarise_runs", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return mhch.experiments.summary
 
 
 def test_paper_table_ranks_ours_against_the_papers(summarise: ModuleType, tmp_path: Path) -> None:
@@ -39,15 +36,28 @@ def test_paper_table_ranks_ours_against_the_papers(summarise: ModuleType, tmp_pa
     assert "Kendall tau = 0.67" in lines[-1] and "Spearman rho = 0.80" in lines[-1]
 
 
-def test_the_command_line_prints_both_layouts(
-    summarise: ModuleType, tmp_path: Path, capsys, monkeypatch
-) -> None:
+def test_the_command_line_prints_both_layouts(tmp_path: Path) -> None:
     for seed in (0, 1):
         write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5 + seed / 100})
-    for argv in ([str(tmp_path)], [str(tmp_path), "--paper", "1"]):
-        monkeypatch.setattr("sys.argv", ["summarise_runs.py", *argv])
-        summarise.main()
-        assert "| dami" in capsys.readouterr().out.lower()
+    for argv in ([str(tmp_path)], [str(tmp_path), "--paper", "1"], [str(tmp_path), "--reference", "dami"]):
+        result = CliRunner().invoke(app, ["summarise", *argv])
+        assert result.exit_code == 0, result.output
+        assert "| dami" in result.output.lower()
+
+
+def test_bad_input_is_one_clear_line(tmp_path: Path) -> None:
+    for args, message in (
+        ([str(tmp_path / "nowhere")], "nowhere: no such directory"),
+        ([str(tmp_path)], "no complete run"),
+        ([str(tmp_path), "--paper", "2"], "--paper takes 1 or 3"),
+    ):
+        result = CliRunner().invoke(app, ["summarise", *args])
+        assert result.exit_code != 0 and message in result.output, result.output
+    run = write_run(tmp_path, "dami", "clothing", 0, {"f1": 0.5})
+    (run / "metrics.json").write_text("{not json")
+    result = CliRunner().invoke(app, ["summarise", str(tmp_path)])
+    assert result.exit_code != 0 and "metrics.json: unreadable test metrics" in result.output
+    assert "Traceback" not in result.output
 
 
 def test_a_rerun_at_another_learning_rate_is_its_own_row(summarise: ModuleType, tmp_path: Path) -> None:

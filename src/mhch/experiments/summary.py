@@ -1,16 +1,16 @@
-"""Mean ± sd of test metrics over the complete runs under OUT/runs/, one Markdown row per
-dataset, model and model-parameter setting, with AUC (which `mhch report`'s tables leave out),
-the degenerate count and the selected epochs; then paired (by fold and seed) and Welch t-tests
-of every setting against a reference model on the same dataset:
+"""Mean ± sd of test metrics over the complete runs under OUT/runs/ (or a folder of `mhch train`
+run directories), one Markdown row per dataset, word vectors, model and setting, with AUC (which
+`mhch report`'s tables leave out), the degenerate count and the selected epochs; then paired (by
+fold and seed) and Welch t-tests of every setting against a reference. `mhch summarise` prints them:
 
-    python benchmarks/summarise_runs.py docs/results/cem-dami-remedies --reference dami-cem-backbone
+    mhch summarise docs/results/cem-dami-remedies --reference dami-cem-backbone
 
 ``--reference-setting DATA VECTORS`` tests every setting instead against the same model and
 parameters at that data and vectors label (each issue-15 step against the rows without extra data),
 with the paper's number for the model where it has one and the share of the reference's gap to it
 that the step closes (the mean difference over the gap, for F1 and GT-I):
 
-    python benchmarks/summarise_runs.py docs/results/ssa-makeup2 --reference-setting makeup2 "word2vec 50 ep"
+    mhch summarise docs/results/ssa-makeup2 --reference-setting makeup2 "word2vec 50 ep"
 
 (quote a label with spaces; the vectors column of the plain table shows each label).
 
@@ -18,15 +18,19 @@ that the step closes (the mean difference over the gap, for F1 and GT-I):
 beside the paper's number for every model, whether the run was causal or faithful, each model's rank
 by F1 on both sides, and Spearman's and Kendall's rank correlations over the models both have:
 
-    python benchmarks/summarise_runs.py docs/results/table1-clothing --paper 1 --data clothing
+    mhch summarise docs/results/table1-clothing --paper 1 --data clothing
+
+Reads config.json, meta.json and metrics.json only (no model, no data). Unlike the report, which
+groups runs by their setting hash, rows here are labelled by what differs (params, lr, extra data,
+vectors), so a reader sees the setting in the row.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import statistics
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -93,6 +97,23 @@ def _causality(meta: dict) -> str:
     return "?" if causal is None else ("causal" if causal else "faithful")
 
 
+class SummaryError(ValueError):
+    """A folder or run record the summary cannot read, named with what is wrong."""
+
+
+def _read(path: Path, what: str, needs: tuple[str, ...]) -> dict:
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        raise SummaryError(f"{path}: unreadable {what} ({err})") from None
+    if not isinstance(value, dict):
+        raise SummaryError(f"{path}: the {what} is not a JSON object")
+    missing = [k for k in needs if k not in value]
+    if missing:
+        raise SummaryError(f"{path}: the {what} lacks {', '.join(missing)}")
+    return value
+
+
 def load(outs: list[str], folds: set[int] | None = None) -> dict[Key, dict[tuple[int, int], dict]]:
     """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/), of ``folds``
     only if given, grouped by setting."""
@@ -100,15 +121,17 @@ def load(outs: list[str], folds: set[int] | None = None) -> dict[Key, dict[tuple
     for out in outs:
         # OUT/runs/<run> as `mhch reproduce` writes it, or a folder of `mhch train` run directories
         root = Path(out) / "runs" if (Path(out) / "runs").is_dir() else Path(out)
-        for run in sorted(root.iterdir()):
+        if not root.is_dir():
+            raise SummaryError(f"{out}: no such directory")
+        for run in sorted(p for p in root.iterdir() if p.is_dir()):
             if not (run / "metrics.json").exists():
-                continue
-            config = json.loads((run / "config.json").read_text())
+                continue  # incomplete: not summarised
+            config = _read(run / "config.json", "run config", ("model", "data", "fold", "seed"))
             if folds is not None and config["fold"] not in folds:
                 continue
-            metrics = json.loads((run / "metrics.json").read_text())
+            metrics = _read(run / "metrics.json", "test metrics", (*METRICS, "selected_epoch"))
             meta_path = run / "meta.json"
-            meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+            meta = _read(meta_path, "run metadata", ()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
             key = (data_label(config), vectors_label(config, meta), config["model"], setting_label(config))
             groups[key][(config["fold"], config["seed"])] = metrics
@@ -148,10 +171,12 @@ def _test_rows(
         a = [runs[k][metric] for k in shared]
         b = [ref[k][metric] for k in shared]
         diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
-        paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
-        welch = stats.ttest_ind(
-            [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
-        ).pvalue
+        with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
+            warnings.simplefilter("ignore", RuntimeWarning)
+            paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
+            welch = stats.ttest_ind(
+                [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
+            ).pvalue
         line = (
             f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
             f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
@@ -236,8 +261,8 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
     our_rank = {id(r): i + 1 for i, r in enumerate(ours_order)}
     with_paper = [r for r in rows if r[6][0] is not None]
     # the paper ranks models, not our settings of them: a model run in two modes shares its rank
-    paper_f1 = {r[0]: r[6][0] for r in with_paper}
-    paper_rank = {m: i + 1 for i, m in enumerate(sorted(paper_f1, key=lambda m: -paper_f1[m]))}
+    paper_by_model: dict[str, float] = {r[0]: f for r in with_paper if (f := r[6][0]) is not None}
+    paper_rank = {m: i + 1 for i, m in enumerate(sorted(paper_by_model, key=lambda m: -paper_by_model[m]))}
     header = ["model", "params", "data", "vectors", "mode", "n", "degenerate", "rank (ours / paper)"]
     for label in ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III"):
         header += [label, f"paper {label}"]
@@ -268,37 +293,3 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
             f"Kendall tau = {tau.statistic:.2f} (p = {tau.pvalue:.3f}).",
         ]
     return lines
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("outs", nargs="+", help="directories holding runs/<run>/{config,metrics}.json")
-    parser.add_argument("--reference", help="model name to test every other setting against")
-    parser.add_argument(
-        "--reference-setting",
-        nargs=2,
-        metavar=("DATA", "VECTORS"),
-        help="test every setting against the same model and params with this data and vectors label",
-    )
-    parser.add_argument("--folds", help="only these folds, e.g. 0 or 0,1 (default: every fold)")
-    parser.add_argument("--paper", type=int, choices=(1, 3), help="print the paper's Table 1 or 3 layout")
-    parser.add_argument("--data", help="the dataset of the --paper table (default: the table's first)")
-    args = parser.parse_args()
-    groups = load(args.outs, None if args.folds is None else {int(f) for f in args.folds.split(",")})
-    if args.paper:
-        paper = {1: TABLE1, 3: TABLE3}[args.paper]
-        print("\n".join(paper_table(groups, args.paper, args.data or paper.datasets[0])))
-        return
-    print("\n".join(table(groups)))
-    if args.reference:
-        print()
-        print("\n".join(tests(groups, args.reference)))
-    if args.reference_setting:
-        print()
-        print("\n".join(setting_tests(groups, *args.reference_setting)))
-
-
-if __name__ == "__main__":
-    main()
