@@ -67,7 +67,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("records", type=Path, help="results directory with runs/<name>/metrics.json")
-    parser.add_argument("--weights", type=Path, required=True, help="directory of the trained runs")
+    parser.add_argument(
+        "--weights", type=Path, help="directory of the trained runs (without it: rebuild from the JSON)"
+    )
     parser.add_argument("--out", type=Path, help="default: RECORDS/tuned-threshold.json")
     args = parser.parse_args()
 
@@ -81,9 +83,11 @@ def main() -> None:
         if record.name in done:  # before the weights: a checkout without them rebuilds the table
             results[record.name] = done[record.name]
             continue
-        weights = args.weights / record.name
-        if not (weights / "best.safetensors").exists():
-            print(f"skipped {record.name}: no weights under {weights}")
+        weights = args.weights / record.name if args.weights is not None else None
+        if weights is None or not (weights / "best.safetensors").exists():
+            print(
+                f"skipped {record.name}: no weights " + (f"under {weights}" if weights else "(no --weights)")
+            )
             continue
         config = json.loads((record / "config.json").read_text())
         at_half = json.loads((record / "metrics.json").read_text())

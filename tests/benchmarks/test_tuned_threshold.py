@@ -56,3 +56,10 @@ def test_thresholds_come_from_validation_and_nothing_is_written_into_the_runs(
     chosen_on = metrics_from_predictions(on_validation, result["threshold"])
     assert result["validation_f1"] == pytest.approx(chosen_on["f1"])  # the threshold is validation's
     assert result["argmax"]["f1"] == json.loads((records / "metrics.json").read_text())["f1"]
+
+    # a checkout without weights rebuilds the table from the JSON, and leaves the JSON as it is
+    saved = (tmp_path / "records" / "tuned-threshold.json").read_bytes()
+    monkeypatch.setattr(sys, "argv", ["tuned_threshold.py", str(tmp_path / "records")])
+    module.main()
+    assert "| LogReg | - | 1 |" in capsys.readouterr().out
+    assert (tmp_path / "records" / "tuned-threshold.json").read_bytes() == saved

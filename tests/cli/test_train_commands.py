@@ -312,3 +312,29 @@ def test_the_default_run_directory_names_a_changed_setting(
     assert plain != changed and plain.startswith("logreg-tiny-fold0-seed0")
     assert {p.name for p in (tmp_path / "runs").iterdir()} == {plain, changed}
     assert all((tmp_path / "runs" / name / "metrics.json").is_file() for name in (plain, changed))
+
+
+def test_documented_settings_keep_the_plain_name_and_an_older_run_is_found_again(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The README's `mhch evaluate runs/dami-clothing-fold0-seed0` needs the plain name for the
+    documented settings; a run an earlier version put under the plain name with another setting
+    is still resumed (here: reported) by the same command."""
+    import shutil
+
+    from mhch.cli.train_commands import default_out_dir
+
+    assert default_out_dir(RunConfig(model="dami", data="clothing")) == Path("runs/dami-clothing-fold0-seed0")
+    monkeypatch.chdir(tmp_path)
+    args = ["train", "--model", "logreg", "--data", str(tiny_jsonl), "--epochs", "1", "--no-progress"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    (named,) = (tmp_path / "runs").iterdir()
+    legacy = tmp_path / "runs" / "logreg-tiny-fold0-seed0"
+    shutil.move(named, legacy)  # where the earlier version wrote it
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert (
+        "run directory: runs/logreg-tiny-fold0-seed0\n" in again.output and "already complete" in again.output
+    )
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == [legacy.name]

@@ -13,6 +13,9 @@ import mhch.experiments.summary
 from mhch.cli.main import app
 from tests.experiments.fake_runs import write_run
 
+# fake_runs writes lr 1e-3 and L2 0, not the models' documented ones: every row's params show them
+FAKE = "lr=0.001, weight_decay=0.0"
+
 
 @pytest.fixture(scope="module")
 def summarise() -> ModuleType:
@@ -39,10 +42,108 @@ def test_paper_table_ranks_ours_against_the_papers(summarise: ModuleType, tmp_pa
 def test_the_command_line_prints_both_layouts(tmp_path: Path) -> None:
     for seed in (0, 1):
         write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5 + seed / 100})
-    for argv in ([str(tmp_path)], [str(tmp_path), "--paper", "1"], [str(tmp_path), "--reference", "dami"]):
+        write_run(tmp_path, "hrn", "clothing", seed, {"f1": 0.4 + seed / 50})
+    for argv in ([str(tmp_path)], [str(tmp_path), "--paper", "1"]):
         result = CliRunner().invoke(app, ["summarise", *argv])
         assert result.exit_code == 0, result.output
         assert "| dami" in result.output.lower()
+    result = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dami"])
+    assert result.exit_code == 0, result.output
+    f1 = [
+        line
+        for line in result.output.splitlines()
+        if line.startswith(f"| clothing | dataset | hrn | {FAKE} | f1 |")
+    ]
+    assert len(f1) == 1 and f1[0].split(" | ")[5] == "-9.5", result.output  # 41.0 - 50.5, paired over 2
+
+
+def test_the_reference_setting_option_takes_two_values(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.4 + seed / 100})
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.5 + seed / 100}, word_vectors="word2vec")
+    args = ["summarise", str(tmp_path), "--reference-setting", "makeup2", "dataset"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert f"| makeup2 | word2vec | rssn | {FAKE} | f1 | +10.0 | " in result.output
+    wrong = CliRunner().invoke(app, [*args[:-1], "glove"])
+    assert wrong.exit_code != 0 and "no run at makeup2 / 'glove'" in wrong.output
+    assert "makeup2 'word2vec'" in wrong.output  # the labels there are, to copy from
+
+
+def test_runs_of_two_settings_never_pool(summarise: ModuleType, tmp_path: Path) -> None:
+    """Rows were keyed by params, lr, data and vectors only: a batch-size rerun shared the row of
+    the default and, at the same fold and seed, silently replaced it."""
+    write_run(tmp_path, "logreg", "clothing", 0, {"f1": 0.4}, batch_size=16)
+    write_run(tmp_path, "logreg", "clothing", 0, {"f1": 0.6}, batch_size=4)
+    groups = summarise.load([str(tmp_path)])
+    assert sorted(params for _d, _v, _m, params in groups) == [
+        f"{FAKE}, batch_size=16",
+        f"{FAKE}, batch_size=4",
+    ]
+    assert all(len(runs) == 1 for runs in groups.values())
+
+
+def test_two_runs_of_one_setting_at_one_fold_and_seed_are_refused(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    import shutil
+
+    write_run(tmp_path / "a", "logreg", "clothing", 0, {"f1": 0.4})
+    write_run(tmp_path / "b", "logreg", "clothing", 0, {"f1": 0.5})
+    with pytest.raises(summarise.SummaryError, match="two runs of one setting at fold 0, seed 0"):
+        summarise.load([str(tmp_path / "a"), str(tmp_path / "b")])
+    shutil.rmtree(tmp_path / "b")
+    shutil.copytree(tmp_path / "a", tmp_path / "b")  # the same run in two folders: counted once
+    assert [len(r) for r in summarise.load([str(tmp_path / "a"), str(tmp_path / "b")]).values()] == [1]
+
+
+def test_one_run_directory_and_the_incomplete_ones(tmp_path: Path) -> None:
+    run = write_run(tmp_path, "logreg", "clothing", 0, {"f1": 0.4})
+    write_run(tmp_path, "logreg", "clothing", 1, {"f1": 0.4}, complete=False)
+    alone = CliRunner().invoke(app, ["summarise", str(run)])
+    assert alone.exit_code == 0 and f"| clothing | dataset | logreg | {FAKE} | 1 |" in alone.output
+    both = CliRunner().invoke(app, ["summarise", str(tmp_path)])
+    assert both.exit_code == 0 and "1 incomplete run(s) left out" in both.output
+
+
+def test_the_paper_layout_refuses_another_corpus(tmp_path: Path) -> None:
+    """Makeup2 runs were printed beside Table 1's Clothing numbers; Table 3 without --data was empty."""
+    for seed in (0, 1):
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.4})
+    wrong = CliRunner().invoke(app, ["summarise", str(tmp_path), "--paper", "1", "--data", "makeup2"])
+    assert wrong.exit_code != 0 and "Table 1 has clothing and makeup1, not makeup2" in wrong.output
+    for args in (["--paper", "1"], ["--paper", "3", "--data", "clothes"]):
+        result = CliRunner().invoke(app, ["summarise", str(tmp_path), *args])
+        assert result.exit_code != 0 and "runs here are on makeup2" in result.output, result.output
+    chosen = CliRunner().invoke(app, ["summarise", str(tmp_path), "--paper", "3"])  # the runs' own dataset
+    assert chosen.exit_code == 0 and f"| RSSN | {FAKE} | makeup2 |" in chosen.output, chosen.output
+
+
+def test_a_reference_that_is_missing_or_ambiguous_is_said(tmp_path: Path) -> None:
+    for seed in (0, 1):
+        write_run(tmp_path, "hrn", "clothing", seed, {"f1": 0.4})
+        write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5}, batch_size=16)
+        write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5}, batch_size=4)
+    missing = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dmai"])
+    assert (
+        missing.exit_code != 0 and "--reference dmai: no run of it here (models: dami, hrn)" in missing.output
+    )
+    two = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dami"])
+    assert two.exit_code == 0 and "note: nothing on clothing / dataset was tested: dami has 2 settings" in (
+        two.output
+    )
+
+
+def test_a_metric_that_is_no_number_is_named(summarise: ModuleType, tmp_path: Path) -> None:
+    import json
+
+    run = write_run(tmp_path, "logreg", "clothing", 0, {"f1": 0.4})
+    metrics = json.loads((run / "metrics.json").read_text()) | {"auc": None}
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    with pytest.raises(
+        summarise.SummaryError, match="metrics.json: the test metrics holds no number for auc"
+    ):
+        summarise.load([str(tmp_path)])
 
 
 def test_bad_input_is_one_clear_line(tmp_path: Path) -> None:
@@ -177,3 +278,17 @@ def test_a_folder_of_train_run_directories_is_read_without_runs(
     (tmp_path / "runs").rename(flat)
     groups = summarise.load([str(flat)])
     assert [len(runs) for runs in groups.values()] == [2]
+
+
+def test_the_rank_correlation_does_not_hang_on_the_order_of_the_folders(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """Rows that differ only in their vectors tied, and the folder given first won."""
+    for seed in (0, 1):
+        write_run(tmp_path / "a", "han", "clothing", seed, {"f1": 0.30}, word_vectors="word2vec")
+        write_run(tmp_path / "b", "han", "clothing", seed, {"f1": 0.50})
+        for model, f1 in (("dami", 0.55), ("hrn", 0.40)):
+            write_run(tmp_path / "c", model, "clothing", seed, {"f1": f1})
+    for order in (["a", "b", "c"], ["b", "a", "c"]):
+        lines = summarise.paper_table(summarise.load([str(tmp_path / f) for f in order]), 1, "clothing")
+        assert "Kendall tau = 1.00" in lines[-1], (order, lines[-1])  # the default vectors' row

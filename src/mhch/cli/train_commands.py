@@ -104,10 +104,21 @@ def check_out_file(path: Path, option: str) -> None:
 
 def default_out_dir(config: RunConfig) -> Path:
     """runs/ plus the name a grid gives the run (:func:`run_id`): a changed setting trains into a
-    directory of its own instead of being refused by the one its default twin left behind."""
+    directory of its own instead of being refused by the one its default twin left behind. A run
+    that an earlier version trained into plain runs/MODEL-DATA-foldK-seedS with this very config
+    stays there, so the same command still resumes (or reports) it."""
     from mhch.training.identity import run_id
+    from mhch.training.trainer import RunConfigMismatch, check_saved_config
 
-    return Path("runs") / run_id(config)
+    named = Path("runs") / run_id(config)
+    legacy = Path("runs") / f"{config.model}-{Path(config.data).stem}-fold{config.fold}-seed{config.seed}"
+    if legacy != named and (legacy / "config.json").is_file():
+        try:
+            check_saved_config(legacy, config.resolved())
+        except (RunConfigMismatch, ValueError, OSError):
+            return named  # another setting's, or unreadable: not this run
+        return legacy
+    return named
 
 
 def _format_value(key: str, value: Any) -> str:
@@ -249,6 +260,8 @@ def train(
             device=device,
         )
         run_dir = out if out is not None else default_out_dir(config)
+        if out is None:  # the name carries a hash for any non-default setting: say where it went
+            _out.print(f"run directory: {run_dir}", highlight=False)
         from mhch.training.rundir import is_complete
 
         finished_before = is_complete(Path(run_dir))

@@ -101,41 +101,107 @@ class SummaryError(ValueError):
     """A folder or run record the summary cannot read, named with what is wrong."""
 
 
-def _read(path: Path, what: str, needs: tuple[str, ...]) -> dict:
+def _read(path: Path, what: str, needs: tuple[str, ...], numbers: tuple[str, ...] = ()) -> dict:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as err:
         raise SummaryError(f"{path}: unreadable {what} ({err})") from None
     if not isinstance(value, dict):
         raise SummaryError(f"{path}: the {what} is not a JSON object")
-    missing = [k for k in needs if k not in value]
+    missing = [k for k in (*needs, *numbers) if k not in value]
     if missing:
         raise SummaryError(f"{path}: the {what} lacks {', '.join(missing)}")
+    odd = [k for k in numbers if isinstance(value[k], bool) or not isinstance(value[k], int | float)]
+    if odd:
+        raise SummaryError(f"{path}: the {what} holds no number for {', '.join(odd)}")
     return value
 
 
-def load(outs: list[str], folds: set[int] | None = None) -> dict[Key, dict[tuple[int, int], dict]]:
-    """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/), of ``folds``
-    only if given, grouped by setting."""
-    groups: dict[Key, dict[tuple[int, int], dict]] = defaultdict(dict)
+# Fields a row's labels already show (params, data, vectors): a setting that differs only in the
+# others (batch size, epochs, threshold, ...) gets them added to its params label.
+_LABELLED_FIELDS = frozenset(
+    {"model_params", "lr", "weight_decay", "extra_train", "extra_train_labels", "word_vectors"}
+    | {"word2vec_epochs", "word2vec_extra_text"}
+)
+
+
+def _run_dirs(out: str) -> list[Path]:
+    """OUT/runs/<run> as `mhch reproduce` writes it, a folder of `mhch train` run directories, or
+    one run directory."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise SummaryError(f"{out}: not a directory (give a run directory or a folder of them)")
+    if not path.is_dir():
+        raise SummaryError(f"{out}: no such directory")
+    if (path / "config.json").exists():
+        return [path]
+    root = path / "runs" if (path / "runs").is_dir() else path
+    return sorted(p for p in root.iterdir() if p.is_dir())
+
+
+def load(
+    outs: list[str],
+    folds: set[int] | None = None,
+    *,
+    metrics_needed: tuple[str, ...] = (),
+    incomplete: list[Path] | None = None,
+) -> dict[Key, dict[tuple[int, int], dict]]:
+    """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/, or OUT where it
+    is one run), of ``folds`` only if given, grouped by setting: every config field that changes a
+    result (:func:`mhch.training.identity.setting_fields`), so runs of two settings never pool.
+    Run directories without metrics.json are appended to ``incomplete``."""
+    from mhch.training.identity import setting_fields
+
+    # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
+    raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
     for out in outs:
-        # OUT/runs/<run> as `mhch reproduce` writes it, or a folder of `mhch train` run directories
-        root = Path(out) / "runs" if (Path(out) / "runs").is_dir() else Path(out)
-        if not root.is_dir():
-            raise SummaryError(f"{out}: no such directory")
-        for run in sorted(p for p in root.iterdir() if p.is_dir()):
+        for run in _run_dirs(out):
             if not (run / "metrics.json").exists():
-                continue  # incomplete: not summarised
+                if incomplete is not None:
+                    incomplete.append(run)
+                continue
             config = _read(run / "config.json", "run config", ("model", "data", "fold", "seed"))
             if folds is not None and config["fold"] not in folds:
                 continue
-            metrics = _read(run / "metrics.json", "test metrics", (*METRICS, "selected_epoch"))
+            needs = (*METRICS, *metrics_needed, "selected_epoch")
+            metrics = _read(run / "metrics.json", "test metrics", (), numbers=needs)
             meta_path = run / "meta.json"
             meta = _read(meta_path, "run metadata", ()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
             key = (data_label(config), vectors_label(config, meta), config["model"], setting_label(config))
-            groups[key][(config["fold"], config["seed"])] = metrics
+            fields = setting_fields(config, ignore=())
+            full = json.dumps(fields, sort_keys=True, default=str)
+            _fields, runs = raw[key].setdefault(full, (fields, {}))
+            at = (config["fold"], config["seed"])
+            if at in runs and runs[at][1] != metrics:
+                raise SummaryError(
+                    f"{runs[at][0]} and {run}: two runs of one setting at fold {at[0]}, seed {at[1]} with "
+                    "different metrics; summarise them apart"
+                )
+            runs[at] = (run, metrics)
+    groups: dict[Key, dict[tuple[int, int], dict]] = {}
+    for key, settings in raw.items():
+        for fields, runs in settings.values():
+            groups[_distinct_key(key, fields, [f for f, _ in settings.values()])] = {
+                at: metrics for at, (_run, metrics) in runs.items()
+            }
     return groups
+
+
+def _distinct_key(key: Key, fields: dict, siblings: list[dict]) -> Key:
+    """``key``, its params label extended by the fields in which its setting differs from the other
+    settings that share its labels (none when it is alone)."""
+    if len(siblings) == 1:
+        return key
+    names = {k for f in siblings for k in f} - _LABELLED_FIELDS
+    differing = sorted(k for k in names if len({json.dumps(f.get(k), default=str) for f in siblings}) > 1)
+    extra = ", ".join(f"{k}={json.dumps(fields.get(k), default=str)}" for k in differing)
+    if not extra:  # they differ only in how a labelled field is spelt: the setting's hash tells them apart
+        from mhch.training.identity import digest
+
+        extra = f"setting={digest(fields)}"
+    data, vectors, model, params = key
+    return data, vectors, model, extra if params == "-" else f"{params}, {extra}"
 
 
 def table(groups: dict[Key, dict[tuple[int, int], dict]]) -> list[str]:
@@ -208,16 +274,23 @@ def _test_header(against: str, gap: bool = False) -> list[str]:
 
 
 def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
-    """Every setting against the reference model on the same data and vectors."""
+    """Every setting against the reference model on the same data and vectors. Where the reference
+    has several settings there, a note line after the table says so instead of picking one."""
     lines = _test_header(reference)
+    notes: dict[tuple[str, str], str] = {}
     for key, runs in sorted(groups.items()):
         data, vectors, model, _ = key
         if model == reference:
             continue
-        refs = [r for (d, v, m, _), r in groups.items() if (d, v, m) == (data, vectors, reference)]
-        if len(refs) == 1 and len(runs) >= 2 and len(refs[0]) >= 2:
-            lines += _test_rows(key, runs, refs[0])
-    return lines
+        refs = {p: r for (d, v, m, p), r in groups.items() if (d, v, m) == (data, vectors, reference)}
+        if len(refs) > 1:
+            notes[(data, vectors)] = (
+                f"note: nothing on {data} / {vectors} was tested: {reference} has {len(refs)} settings there "
+                f"({'; '.join(sorted(refs))}); summarise their folders apart"
+            )
+        elif len(refs) == 1 and len(runs) >= 2 and len(ref := next(iter(refs.values()))) >= 2:
+            lines += _test_rows(key, runs, ref)
+    return lines + (["", *notes.values()] if notes else [])
 
 
 def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vectors: str) -> list[str]:
@@ -233,6 +306,11 @@ def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vec
     return lines
 
 
+def paper_datasets(number: int) -> tuple[str, ...]:
+    """The datasets of the paper's Table 1 or 3, as mhch names them."""
+    return {1: TABLE1, 3: TABLE3}[number].datasets
+
+
 def _field_count(params: str) -> int:
     """How many non-default fields a :func:`setting_label` names (JSON values hold no ``, name=``)."""
     return 0 if params == "-" else len(re.findall(r"(?:^|, )\w+=", params))
@@ -241,8 +319,10 @@ def _field_count(params: str) -> int:
 def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, data: str) -> list[str]:
     """Our rows beside the paper's for one dataset of Table 1 or 3, with the F1 ranks on both sides."""
     table = {1: TABLE1, 3: TABLE3}[number]
+    if data not in table.datasets:  # another corpus's numbers must never stand beside ours
+        raise SummaryError(f"Table {number} has {' and '.join(table.datasets)}, not {data}")
     macro = table.macro_f1_key  # the Mac.F1 form behind the table's numbers
-    paper_data = data if data in table.datasets else table.datasets[0]
+    paper_data = data
     metrics = ("f1", macro, "gt_1", "gt_2", "gt_3")
     paper_keys = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3")
     rows = []
@@ -277,9 +357,12 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
     # one row per model for the correlation (a model run in two settings would count twice)
     # The documented setting stands for its model: fewest non-default fields first (a baseline's
     # default mode before mode="causal", the documented lr before a rerun's), then the plain data (a
-    # model run with extra data keeps its plain row), then the label, so no hash decides.
+    # model run with extra data keeps its plain row), then the default vectors option, then the
+    # labels, so neither a hash nor the order of the folders decides.
     per_model: dict[str, tuple] = {}
-    for r in sorted(with_paper, key=lambda r: (_field_count(r[1]), r[8] != data, r[1])):
+    for r in sorted(
+        with_paper, key=lambda r: (_field_count(r[1]), r[8] != data, r[9] != "dataset", r[1], r[9])
+    ):
         per_model.setdefault(r[0], r)
     if len(per_model) >= 3:
         ours_f1 = [r[5][0] for r in per_model.values()]
