@@ -15,6 +15,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from mhch.atomic import atomic_path  # noqa: E402
+
 RUNS = {
     "dami_s0.jsonl": "DAMI",
     "cem-dami-c_s0.jsonl": "CEM-DAMI(C), paper preset",
@@ -53,7 +55,9 @@ def main() -> None:
     ax_loss.legend(fontsize=7)
     fig.suptitle("Clothing fold 0, seed 0, batch 32")
     fig.tight_layout()
-    fig.savefig(folder / "cem_dami_collapse.png", dpi=110)
+    with atomic_path(folder / "cem_dami_collapse.png") as tmp:  # never a half-written figure
+        fig.savefig(tmp, format="png", dpi=110)
+        tmp.chmod(0o644)  # the temp file is readable by its owner only
     for name, label in TABLE_ONLY.items():
         path = folder / name
         if path.exists():
