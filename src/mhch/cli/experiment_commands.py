@@ -157,8 +157,7 @@ def summarise(
 ) -> None:
     """Mean ± sd of every setting's test metrics (AUC, degenerate runs and selected epochs included)
     as Markdown, and t-tests against a reference (no training)."""
-    from mhch.experiments.paper_numbers import TABLE1, TABLE3
-    from mhch.experiments.summary import load, paper_datasets, paper_table, setting_tests, table, tests
+    from mhch.experiments.summary import summary_lines
 
     chosen = _ints(folds, "--folds")
     if paper is not None and paper not in (1, 3):
@@ -171,49 +170,15 @@ def summarise(
         )
     incomplete: list[Path] = []
     try:
-        needs = () if paper is None else ({1: TABLE1, 3: TABLE3}[paper].macro_f1_key,)
-        groups = load(
+        lines = summary_lines(
             [str(o) for o in outs],
-            None if chosen is None else set(chosen),
-            metrics_needed=needs,
+            folds=None if chosen is None else set(chosen),
+            reference=reference,
+            reference_setting=reference_setting,
+            paper=paper,
+            data=data,
             incomplete=incomplete,
         )
-        if not groups:
-            where = ", ".join(map(str, outs)) + (" (those folds)" if chosen is not None else "")
-            raise ValueError(f"{where}: no complete run (a run directory with metrics.json)")
-        present = sorted({d.split("+", 1)[0] for d, _v, _m, _p in groups})
-        if paper is not None:
-            if data is None:  # the one dataset of the table that these runs have
-                candidates = [d for d in present if d in paper_datasets(paper)]
-                if len(candidates) != 1:
-                    raise ValueError(
-                        f"--paper {paper}: choose --data among {', '.join(paper_datasets(paper))} (runs here "
-                        f"are on {', '.join(present)})"
-                    )
-                data = candidates[0]
-            elif data not in present:
-                raise ValueError(
-                    f"--data {data}: no run here is on it (runs here are on {', '.join(present)})"
-                )
-            lines = paper_table(groups, paper, data)
-        else:
-            lines = table(groups)
-            models = sorted({m for _d, _v, m, _p in groups})
-            if reference:
-                if reference not in models:
-                    raise ValueError(
-                        f"--reference {reference}: no run of it here (models: {', '.join(models)})"
-                    )
-                lines += ["", *tests(groups, reference)]
-            if reference_setting:
-                labels = sorted({(d, v) for d, v, _m, _p in groups})
-                if tuple(reference_setting) not in labels:
-                    listed = "; ".join(f"{d} {v!r}" for d, v in labels)
-                    raise ValueError(
-                        f"--reference-setting: no run at {reference_setting[0]} / "
-                        f"{reference_setting[1]!r} (data and vectors here: {listed})"
-                    )
-                lines += ["", *setting_tests(groups, *reference_setting)]
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None
     typer.echo("\n".join(lines))  # Markdown, exactly (no console markup or wrapping)

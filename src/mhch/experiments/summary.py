@@ -376,3 +376,53 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
             f"Kendall tau = {tau.statistic:.2f} (p = {tau.pvalue:.3f}).",
         ]
     return lines
+
+
+def summary_lines(
+    outs: list[str],
+    *,
+    folds: set[int] | None = None,
+    reference: str | None = None,
+    reference_setting: tuple[str, str] | None = None,
+    paper: int | None = None,
+    data: str | None = None,
+    incomplete: list[Path] | None = None,
+) -> list[str]:
+    """What `mhch summarise` prints: the setting table and the tests asked for, or (``paper``) the
+    paper's Table 1 or 3 layout for ``data`` (by default the one of its datasets the runs are on).
+    A reference, a reference setting or a dataset the runs do not have is refused by name."""
+    table_of = {1: TABLE1, 3: TABLE3}
+    needs = () if paper is None else (table_of[paper].macro_f1_key,)
+    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete)
+    if not groups:
+        where = ", ".join(outs) + (" (those folds)" if folds is not None else "")
+        raise SummaryError(f"{where}: no complete run (a run directory with metrics.json)")
+    present = sorted({d.split("+", 1)[0] for d, _v, _m, _p in groups})
+    if paper is not None:
+        if data is None:  # the one dataset of the table that these runs have
+            candidates = [d for d in present if d in paper_datasets(paper)]
+            if len(candidates) != 1:
+                raise SummaryError(
+                    f"--paper {paper}: choose --data among {', '.join(paper_datasets(paper))} (runs here "
+                    f"are on {', '.join(present)})"
+                )
+            data = candidates[0]
+        elif data not in present:
+            raise SummaryError(f"--data {data}: no run here is on it (runs here are on {', '.join(present)})")
+        return paper_table(groups, paper, data)
+    lines = table(groups)
+    if reference:
+        models = sorted({m for _d, _v, m, _p in groups})
+        if reference not in models:
+            raise SummaryError(f"--reference {reference}: no run of it here (models: {', '.join(models)})")
+        lines += ["", *tests(groups, reference)]
+    if reference_setting:
+        labels = sorted({(d, v) for d, v, _m, _p in groups})
+        if tuple(reference_setting) not in labels:
+            listed = "; ".join(f"{d} {v!r}" for d, v in labels)
+            raise SummaryError(
+                f"--reference-setting: no run at {reference_setting[0]} / {reference_setting[1]!r} (data and "
+                f"vectors here: {listed})"
+            )
+        lines += ["", *setting_tests(groups, *reference_setting)]
+    return lines
