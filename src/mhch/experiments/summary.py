@@ -38,6 +38,7 @@ from scipy import stats
 
 from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import TABLE1, TABLE3, model_label
+from mhch.training.identity import digest, setting_fields
 
 METRICS = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
 HEADER = ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III", "IC", "AUC")
@@ -150,8 +151,6 @@ def load(
     is one run), of ``folds`` only if given, grouped by setting: every config field that changes a
     result (:func:`mhch.training.identity.setting_fields`), so runs of two settings never pool.
     Run directories without metrics.json are appended to ``incomplete``."""
-    from mhch.training.identity import setting_fields
-
     # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
     raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
     for out in outs:
@@ -197,8 +196,6 @@ def _distinct_key(key: Key, fields: dict, siblings: list[dict]) -> Key:
     differing = sorted(k for k in names if len({json.dumps(f.get(k), default=str) for f in siblings}) > 1)
     extra = ", ".join(f"{k}={json.dumps(fields.get(k), default=str)}" for k in differing)
     if not extra:  # they differ only in how a labelled field is spelt: the setting's hash tells them apart
-        from mhch.training.identity import digest
-
         extra = f"setting={digest(fields)}"
     data, vectors, model, params = key
     return data, vectors, model, extra if params == "-" else f"{params}, {extra}"
