@@ -10,9 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from mhch.experiments.archive import RECORD_FILES
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
-SMALL_FILES = {"config.json", "meta.json", "epochs.jsonl", "metrics.json"}
+SMALL_FILES = set(RECORD_FILES)  # what `mhch records` copies
 
 
 def _git(*args: str) -> subprocess.CompletedProcess[str]:

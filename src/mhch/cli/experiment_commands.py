@@ -1,4 +1,4 @@
-"""`mhch reproduce` and `mhch report`: argument parsing and printing only; the work is in
+"""`mhch reproduce`, `report`, `summarise` and `records`: argument parsing and printing only; the work is in
 :mod:`mhch.experiments`."""
 
 from __future__ import annotations
@@ -184,3 +184,45 @@ def summarise(
     typer.echo("\n".join(lines))  # Markdown, exactly (no console markup or wrapping)
     if incomplete:
         _err.print(f"note: {len(incomplete)} incomplete run(s) left out (no metrics.json)", highlight=False)
+
+
+@commands.command("records")
+def records(
+    src: Path = typer.Argument(..., help="Where the runs are: a `mhch reproduce` --out (holding runs/)."),
+    dest: Path = typer.Argument(..., help="Where their records go, e.g. a folder under docs/ to commit."),
+    grid: list[Path] | None = typer.Option(
+        None, "--grid", help="Only the runs of this grid TOML (repeatable); else every complete run."
+    ),
+    data_dir: str | None = typer.Option(
+        None, "--data-dir", help="The --data-dir the grid ran with (else $MHCH_DATA_DIR)."
+    ),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be copied; write nothing."),
+) -> None:
+    """Copy the records of every complete run under SRC/runs/ to DEST/runs/: config, meta,
+    epochs and metrics (and a chosen threshold), without weights, checkpoints or word vectors.
+
+    These small files are what to commit: `mhch report` and `mhch summarise` rebuild from them,
+    and copied back into a grid's --out (`mhch records DEST OUT`) they count as done, so the grid
+    resumes on another machine. A complete run already at DEST with other records is refused.
+    """
+    from mhch.experiments.archive import copy_records, plan_copy
+    from mhch.experiments.grid import expand, load_grid
+
+    try:
+        names: set[str] | None = None
+        if grid:
+            names = set()
+            for path in grid:
+                names.update(run.name for run in expand(load_grid(path), data_dir=data_dir).runs)
+        plan = (plan_copy if dry_run else copy_records)(src, dest, names=names)
+    except (ValueError, OSError) as err:
+        raise fail(str(err)) from None
+    verb = "would copy" if dry_run else "copied"
+    for name in plan.copy:
+        _out.print(f"{verb} {escape(name)}", highlight=False)
+    _out.print(
+        f"{verb} {len(plan.copy)} run(s) to {dest / 'runs'}; {len(plan.present)} already there",
+        highlight=False,
+    )
+    if plan.incomplete:
+        _err.print(f"note: {len(plan.incomplete)} incomplete run(s) left out", highlight=False)

@@ -1,0 +1,128 @@
+"""`mhch records`: the record files of complete runs, and nothing else, copied so that a report
+rebuilds from them and a grid resumes from them on another machine."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from fake_runs import write_run
+from typer.testing import CliRunner
+
+from mhch.cli.main import app
+from mhch.experiments import archive
+from mhch.experiments.archive import ArchiveError, copy_records, plan_copy
+from mhch.training.rundir import is_complete
+
+
+def _grid_out(root: Path) -> Path:
+    out = root / "out"
+    for seed in (0, 1):
+        run = write_run(out, "rssn", "makeup2", seed, {"f1": 0.4 + seed / 10})
+        (run / "epochs.jsonl").write_text('{"epoch": 1}\n', encoding="utf-8")
+        (run / "best.safetensors").write_bytes(b"weights")
+        (run / "checkpoint.pt").write_bytes(b"state")
+        (run / "word_vectors.npy").write_bytes(b"vectors")
+    write_run(out, "rssn", "makeup2", 2, {}, complete=False)  # in flight: left out
+    return out
+
+
+def test_copies_only_the_records_of_complete_runs(tmp_path: Path) -> None:
+    out, dest = _grid_out(tmp_path), tmp_path / "docs"
+    plan = copy_records(out, dest)
+    assert len(plan.copy) == 2 and plan.present == [] and len(plan.incomplete) == 1
+    for name in plan.copy:
+        copied = dest / "runs" / name
+        assert sorted(p.name for p in copied.iterdir()) == [
+            "config.json",
+            "epochs.jsonl",
+            "meta.json",
+            "metrics.json",
+        ]
+        for file in copied.iterdir():
+            assert file.read_bytes() == (out / "runs" / name / file.name).read_bytes()
+        assert is_complete(copied)
+    again = copy_records(out, dest)  # rerunning copies nothing
+    assert again.copy == [] and sorted(again.present) == sorted(plan.copy)
+
+
+def test_a_chosen_threshold_travels_with_its_run(tmp_path: Path) -> None:
+    out = _grid_out(tmp_path)
+    run = next(p for p in (out / "runs").iterdir() if is_complete(p))
+    (run / "threshold.json").write_text('{"threshold": 0.3}', encoding="utf-8")
+    copy_records(out, tmp_path / "docs")
+    assert (tmp_path / "docs" / "runs" / run.name / "threshold.json").read_text() == '{"threshold": 0.3}'
+
+
+def test_a_conflicting_complete_run_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+    out, dest = _grid_out(tmp_path), tmp_path / "docs"
+    first = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[0]
+    copy_records(out, dest, names={first})
+    (dest / "runs" / first / "metrics.json").write_text('{"selected_epoch": 1, "f1": 0.9}', encoding="utf-8")
+    with pytest.raises(ArchiveError, match=rf"{first}.*differing: metrics.json"):
+        copy_records(out, dest)
+    assert sorted(p.name for p in (dest / "runs").iterdir()) == [first]  # the other run not copied
+
+
+def test_a_partial_run_at_the_destination_is_superseded(tmp_path: Path) -> None:
+    """Copied back into a grid's --out, a committed complete run replaces the partial one that a
+    killed sitting left there (its records; its checkpoint is never read again)."""
+    out, dest = _grid_out(tmp_path), tmp_path / "fresh"
+    name = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[0]
+    (dest / "runs" / name).mkdir(parents=True)
+    (dest / "runs" / name / "epochs.jsonl").write_text('{"epoch": 0}\n', encoding="utf-8")
+    assert name in plan_copy(out, dest).copy
+    copy_records(out, dest)
+    assert (dest / "runs" / name / "epochs.jsonl").read_text() == '{"epoch": 1}\n'
+
+
+def test_a_copy_cut_short_leaves_an_incomplete_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out, dest = _grid_out(tmp_path), tmp_path / "docs"
+    real = archive.write_bytes_atomic
+
+    def dies_at_metrics(path: Path, data: bytes) -> None:
+        if Path(path).name == "metrics.json":
+            raise OSError("disk full")
+        real(path, data)
+
+    monkeypatch.setattr(archive, "write_bytes_atomic", dies_at_metrics)
+    with pytest.raises(OSError):
+        copy_records(out, dest)
+    assert not any(is_complete(p) for p in (dest / "runs").iterdir())
+
+
+def test_a_complete_run_without_its_epochs_is_named(tmp_path: Path) -> None:
+    out = _grid_out(tmp_path)
+    run = next(p for p in (out / "runs").iterdir() if is_complete(p))
+    (run / "epochs.jsonl").unlink()
+    with pytest.raises(ArchiveError, match=rf"{run.name}: complete but without epochs.jsonl"):
+        plan_copy(out, tmp_path / "docs")
+
+
+def test_records_resume_a_grid_on_a_fresh_output_directory(tmp_path: Path) -> None:
+    """Train a tiny grid, keep only its records, copy them into a new --out: the grid there has
+    nothing left to run, and its report holds the same metrics."""
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        '[grid]\nname = "tiny"\ndatasets = ["synth"]\nmodels = ["logreg"]\nseeds = [0, 1]\n'
+        "[overrides]\nepochs = 1\nmax_steps_per_epoch = 2\n",
+        encoding="utf-8",
+    )
+    runner = CliRunner()
+    reproduce = ["reproduce", "--grid", str(grid), "--jobs", "1", "--out"]
+    first = runner.invoke(app, [*reproduce, str(tmp_path / "a")])
+    assert first.exit_code == 0, first.output
+    kept = runner.invoke(app, ["records", str(tmp_path / "a"), str(tmp_path / "kept"), "--grid", str(grid)])
+    assert kept.exit_code == 0 and "copied 2 run(s)" in kept.output, kept.output
+    back = runner.invoke(app, ["records", str(tmp_path / "kept"), str(tmp_path / "b")])
+    assert back.exit_code == 0, back.output
+    second = runner.invoke(app, [*reproduce, str(tmp_path / "b")])
+    assert "2 runs: 2 were already complete, 0 ran here" in second.output, second.output
+    for run in (tmp_path / "a" / "runs").iterdir():
+        metrics = json.loads((run / "metrics.json").read_text(encoding="utf-8"))
+        assert json.loads((tmp_path / "b" / "runs" / run.name / "metrics.json").read_text()) == metrics
+    other = tmp_path / "other.toml"
+    other.write_text(grid.read_text().replace("seeds = [0, 1]", "seeds = [5]"), encoding="utf-8")
+    none = runner.invoke(app, ["records", str(tmp_path / "a"), str(tmp_path / "c"), "--grid", str(other)])
+    assert "copied 0 run(s)" in none.output, none.output  # another grid's runs stay behind
