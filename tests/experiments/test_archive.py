@@ -57,12 +57,13 @@ def test_a_chosen_threshold_travels_with_its_run(tmp_path: Path) -> None:
 
 def test_a_conflicting_complete_run_is_refused_before_anything_is_written(tmp_path: Path) -> None:
     out, dest = _grid_out(tmp_path), tmp_path / "docs"
-    first = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[0]
-    copy_records(out, dest, names={first})
-    (dest / "runs" / first / "metrics.json").write_text('{"selected_epoch": 1, "f1": 0.9}', encoding="utf-8")
-    with pytest.raises(ArchiveError, match=rf"{first}.*differing: metrics.json"):
+    last = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[-1]
+    copy_records(out, dest, names={last})
+    (dest / "runs" / last / "metrics.json").write_text('{"selected_epoch": 1, "f1": 0.9}', encoding="utf-8")
+    with pytest.raises(ArchiveError, match=rf"{last}.*differing: metrics.json"):
         copy_records(out, dest)
-    assert sorted(p.name for p in (dest / "runs").iterdir()) == [first]  # the other run not copied
+    # the conflict is the last run in order: the runs before it were not copied either
+    assert sorted(p.name for p in (dest / "runs").iterdir()) == [last]
 
 
 def test_a_partial_run_at_the_destination_is_superseded(tmp_path: Path) -> None:
@@ -70,23 +71,59 @@ def test_a_partial_run_at_the_destination_is_superseded(tmp_path: Path) -> None:
     killed sitting left there (its records; its checkpoint is never read again)."""
     out, dest = _grid_out(tmp_path), tmp_path / "fresh"
     name = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[0]
-    (dest / "runs" / name).mkdir(parents=True)
-    (dest / "runs" / name / "epochs.jsonl").write_text('{"epoch": 0}\n', encoding="utf-8")
+    partial = dest / "runs" / name
+    partial.mkdir(parents=True)
+    (partial / "epochs.jsonl").write_text('{"epoch": 0}\n', encoding="utf-8")
+    for stale in ("checkpoint.pt", "best.safetensors", "threshold.json", "word_vectors.npy"):
+        (partial / stale).write_bytes(b"from the killed sitting")
+    (partial / "notes.txt").write_text("mine", encoding="utf-8")
     assert name in plan_copy(out, dest).copy
     copy_records(out, dest)
-    assert (dest / "runs" / name / "epochs.jsonl").read_text() == '{"epoch": 1}\n'
+    assert (partial / "epochs.jsonl").read_text() == '{"epoch": 1}\n'
+    # no weights or threshold of the unfinished training beside the copied metrics; others' files kept
+    assert sorted(p.name for p in partial.iterdir() if p.name != ".lock") == [
+        "config.json",
+        "epochs.jsonl",
+        "meta.json",
+        "metrics.json",
+        "notes.txt",
+    ]
+
+
+def test_a_partial_run_that_a_trainer_holds_is_not_touched(tmp_path: Path) -> None:
+    from mhch.training.rundir import RunLockedError, run_lock
+
+    out, dest = _grid_out(tmp_path), tmp_path / "fresh"
+    name = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[0]
+    partial = dest / "runs" / name
+    partial.mkdir(parents=True)
+    (partial / "checkpoint.pt").write_bytes(b"training")
+    with run_lock(partial), pytest.raises(RunLockedError):
+        copy_records(out, dest, names={name})
+    assert (partial / "checkpoint.pt").read_bytes() == b"training"
 
 
 def test_a_copy_cut_short_leaves_an_incomplete_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out, dest = _grid_out(tmp_path), tmp_path / "docs"
     real = archive.write_bytes_atomic
 
-    def dies_at_metrics(path: Path, data: bytes) -> None:
-        if Path(path).name == "metrics.json":
+    written: list[str] = []
+
+    def record(path: Path, data: bytes) -> None:
+        written.append(Path(path).name)
+        real(path, data)
+
+    monkeypatch.setattr(archive, "write_bytes_atomic", record)
+    copy_records(out, tmp_path / "whole")
+    assert written[-1] == "metrics.json" and written.count("metrics.json") == 2
+    assert written[: written.index("metrics.json")] == ["config.json", "meta.json", "epochs.jsonl"]
+
+    def dies_at_epochs(path: Path, data: bytes) -> None:
+        if Path(path).name == "epochs.jsonl":
             raise OSError("disk full")
         real(path, data)
 
-    monkeypatch.setattr(archive, "write_bytes_atomic", dies_at_metrics)
+    monkeypatch.setattr(archive, "write_bytes_atomic", dies_at_epochs)
     with pytest.raises(OSError):
         copy_records(out, dest)
     assert not any(is_complete(p) for p in (dest / "runs").iterdir())
@@ -98,6 +135,31 @@ def test_a_complete_run_without_its_epochs_is_named(tmp_path: Path) -> None:
     (run / "epochs.jsonl").unlink()
     with pytest.raises(ArchiveError, match=rf"{run.name}: complete but without epochs.jsonl"):
         plan_copy(out, tmp_path / "docs")
+
+
+@pytest.mark.parametrize("where", ["dest", "dest/runs", "dest/runs/RUN"])
+def test_a_file_in_the_way_is_named_before_anything_is_written(tmp_path: Path, where: str) -> None:
+    out = _grid_out(tmp_path)
+    last = sorted(p.name for p in (out / "runs").iterdir() if is_complete(p))[-1]
+    obstacle = tmp_path / where.replace("RUN", last)
+    obstacle.parent.mkdir(parents=True, exist_ok=True)
+    obstacle.write_text("x", encoding="utf-8")
+    with pytest.raises(ArchiveError, match=rf"{obstacle} is a file"):
+        copy_records(out, tmp_path / "dest")
+    if where == "dest/runs/RUN":
+        assert [p.name for p in (tmp_path / "dest" / "runs").iterdir()] == [last]
+
+
+def test_source_and_destination_must_not_nest(tmp_path: Path) -> None:
+    out = _grid_out(tmp_path)
+    for dest in (out, out / "runs", out / "runs" / "deeper"):
+        with pytest.raises(ArchiveError, match="same directory|inside"):
+            plan_copy(out, dest)
+    nested = _grid_out(tmp_path / "top" / "runs")  # top/runs/out: a "run" of top
+    with pytest.raises(ArchiveError, match="inside"):
+        plan_copy(nested, tmp_path / "top")
+    with pytest.raises(ArchiveError, match="holds run directories itself"):
+        plan_copy(out / "runs", tmp_path / "docs")
 
 
 def test_records_resume_a_grid_on_a_fresh_output_directory(tmp_path: Path) -> None:
@@ -126,3 +188,4 @@ def test_records_resume_a_grid_on_a_fresh_output_directory(tmp_path: Path) -> No
     other.write_text(grid.read_text().replace("seeds = [0, 1]", "seeds = [5]"), encoding="utf-8")
     none = runner.invoke(app, ["records", str(tmp_path / "a"), str(tmp_path / "c"), "--grid", str(other)])
     assert "copied 0 run(s)" in none.output, none.output  # another grid's runs stay behind
+    assert "1 of the grid's runs are not under" in none.output

@@ -193,9 +193,6 @@ def records(
     grid: list[Path] | None = typer.Option(
         None, "--grid", help="Only the runs of this grid TOML (repeatable); else every complete run."
     ),
-    data_dir: str | None = typer.Option(
-        None, "--data-dir", help="The --data-dir the grid ran with (else $MHCH_DATA_DIR)."
-    ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be copied; write nothing."),
 ) -> None:
     """Copy the records of every complete run under SRC/runs/ to DEST/runs/: config, meta,
@@ -207,13 +204,18 @@ def records(
     """
     from mhch.experiments.archive import copy_records, plan_copy
     from mhch.experiments.grid import expand, load_grid
+    from mhch.experiments.records import RUNS_DIR
 
     try:
         names: set[str] | None = None
         if grid:
             names = set()
             for path in grid:
-                names.update(run.name for run in expand(load_grid(path), data_dir=data_dir).runs)
+                # Run names do not depend on where the data is, so the grid's datasets need not be
+                # here: every dataset counts as present, with every fold (a superset is a safe filter).
+                everywhere = {"is_available": lambda _: True, "original_split": lambda _: False}
+                expansion = expand(load_grid(path), **everywhere)
+                names.update(run.name for run in expansion.runs)
         plan = (plan_copy if dry_run else copy_records)(src, dest, names=names)
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None
@@ -221,8 +223,11 @@ def records(
     for name in plan.copy:
         _out.print(f"{verb} {escape(name)}", highlight=False)
     _out.print(
-        f"{verb} {len(plan.copy)} run(s) to {dest / 'runs'}; {len(plan.present)} already there",
+        f"{verb} {len(plan.copy)} run(s) to {dest / RUNS_DIR}; {len(plan.present)} already there",
         highlight=False,
     )
     if plan.incomplete:
         _err.print(f"note: {len(plan.incomplete)} incomplete run(s) left out", highlight=False)
+    if plan.absent:
+        where = src / RUNS_DIR
+        _err.print(f"note: {len(plan.absent)} of the grid's runs are not under {where}", highlight=False)
