@@ -213,8 +213,8 @@ def records(
             for path in grid:
                 # Run names do not depend on where the data is, so the grid's datasets need not be
                 # here: every dataset counts as present, with every fold (a superset is a safe filter).
-                everywhere = {"is_available": lambda _: True, "original_split": lambda _: False}
-                expansion = expand(load_grid(path), **everywhere)
+                spec = load_grid(path)
+                expansion = expand(spec, is_available=lambda _: True, original_split=lambda _: False)
                 names.update(run.name for run in expansion.runs)
         plan = (plan_copy if dry_run else copy_records)(src, dest, names=names)
     except (ValueError, OSError) as err:
