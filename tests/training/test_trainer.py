@@ -58,6 +58,8 @@ def test_run_directory_selection_and_reload(tiny_jsonl: Path, tmp_path: Path) ->
     assert meta["protocol"] == "public-subset" and meta["fold"] == 0 and meta["seed"] == 0
     assert meta["data_info"]["vocab_size"] == 22 and meta["selection_metric"] == "f1"
     assert meta["torch_version"] == torch.__version__ and meta["code_version"]
+    env = meta["environment"]  # what the same seed's result depends on besides code and data
+    assert env["torch_threads"] == torch.get_num_threads() and env["cpu"] and env["python"].startswith("3.")
 
     records = _records(run_dir)
     assert [r["epoch"] for r in records] == [1, 2, 3, 4]

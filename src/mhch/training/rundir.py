@@ -3,7 +3,8 @@
 ```
 RUN/config.json       the resolved RunConfig
 RUN/meta.json         seed, data fingerprint, code version, protocol, fold, mode/preset, torch version,
-                      DataInfo (so the model can be rebuilt without the dataset), selection metric
+                      the machine it started on (CPU, threads, Python, platform), DataInfo (so the
+                      model can be rebuilt without the dataset), selection metric
 RUN/epochs.jsonl      one line per completed epoch
 RUN/checkpoint.pt     resume state after the last completed epoch
 RUN/best.safetensors  weights of the selected epoch
@@ -25,6 +26,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import platform
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -63,6 +66,7 @@ __all__ = [
     "RunLockedError",
     "check_run_dir",
     "code_version",
+    "environment",
     "is_complete",
     "load_run",
     "run_lock",
@@ -126,6 +130,30 @@ class LoadedRun:
     meta: dict[str, Any]
     truncation: Truncation
     metrics: dict[str, Any] | None  # test metrics when the run is complete
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what the platform module knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.startswith("model name"):
+                return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def environment() -> dict[str, Any]:
+    """Where a run started: float32 results can differ in their last digits between CPUs (the
+    kernels take other instruction paths) and between thread counts (other summation orders), so
+    the same seed gives the same result only where these match."""
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 @cache

@@ -64,6 +64,7 @@ from mhch.training.rundir import (
     VOCAB,
     RunDirError,
     code_version,
+    environment,
     is_complete,
     run_lock,
 )
@@ -251,6 +252,7 @@ def _meta(
         "raw_text": data.vocab is not None,  # serving such a run needs its vocab.json
         "code_version": code_version(),
         "torch_version": torch.__version__,
+        "environment": environment(),  # where the run started (a resumed run may finish elsewhere)
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
