@@ -2,7 +2,7 @@
 what the bucketed, packed and padded layouts do: in float64 the same training outputs and every
 gradient to 1e-9 with dropout on (so the dropout stream is the same), on synthetic batches with
 edge cases (empty and length-1 utterances, agent-only dialogues) and on real batches of both
-datasets; causal outputs stay bit-identical under later changes; steps are deterministic."""
+datasets; causal outputs stay unchanged under later changes (tests/causality.py); steps are deterministic."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import pytest
 import test_dami
 import test_rssn
 import torch
+from causality import assert_prefix_unchanged
 from torch import nn
 
 from mhch.catalog import DataInfo, build_model
@@ -235,7 +236,7 @@ def test_fused_bilstm_handles_a_batch_of_empty_utterances_only() -> None:
 
 @pytest.mark.parametrize("layout", FAST)
 @pytest.mark.parametrize("vector", ["rssn", "cem"])
-def test_fast_causal_training_outputs_ignore_later_utterances_bit_for_bit(vector: str, layout: str) -> None:
+def test_fast_causal_training_outputs_ignore_later_utterances(vector: str, layout: str) -> None:
     """The property the in-order sums exist for holds on the training path too (dropout off, so
     the outputs are comparable across dialogues)."""
     model = with_layout(test_rssn.tiny_model(mode="causal", utterance_vector=vector, dropout=0.0), layout)
@@ -247,10 +248,16 @@ def test_fast_causal_training_outputs_ignore_later_utterances_bit_for_bit(vector
             return model.train()(collate([d], RSSN_TRUNCATION))
 
     ref = outputs(base)
-    for name, variant in test_rssn._variants(base, t).items():
+    for name, (variant, same_shapes) in test_rssn._variants(base, t).items():
         out = outputs(variant)
-        assert torch.equal(out.handoff_probs[:, : t + 1], ref.handoff_probs[:, : t + 1]), name
-        assert torch.equal(out.sentiment_probs[:, : t + 1], ref.sentiment_probs[:, : t + 1]), name
+        for field in ("handoff_probs", "sentiment_probs"):
+            assert_prefix_unchanged(
+                getattr(out, field).detach(),
+                getattr(ref, field).detach(),
+                t,
+                f"{name}: {field}",
+                same_shapes=same_shapes,
+            )
 
 
 @pytest.mark.parametrize("name", ["rssn", "dami"])

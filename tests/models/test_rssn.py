@@ -8,6 +8,7 @@ import random
 import numpy as np
 import pytest
 import torch
+from causality import ROUNDING, assert_prefix_unchanged
 
 from mhch.catalog import DataInfo, build_model, get_spec
 from mhch.data.batching import Truncation, collate
@@ -167,38 +168,47 @@ def test_position_weights_are_the_static_softmax_over_50_slots() -> None:
 # ----------------------------------------------------------------------------- causality
 
 
-def _variants(base: Dialogue, t: int) -> dict[str, Dialogue]:
-    """Dialogues equal to ``base`` up to utterance t (0-based) and different after it."""
+def _variants(base: Dialogue, t: int) -> dict[str, tuple[Dialogue, bool]]:
+    """Dialogues equal to ``base`` up to utterance t (0-based) and different after it, each with
+    whether its batch keeps ``base``'s shapes (then outputs up to t must keep their bits;
+    tests/causality.py)."""
     rng = random.Random(5)
     kept = base.utterances[: t + 1]
     later = base.utterances[t + 1 :]
     retokenised = [
         Utterance(u.role, [rng.randrange(1, VOCAB) for _ in range(rng.randrange(0, 40))]) for u in later
     ]
+    same_lengths = [Utterance(u.role, [rng.randrange(1, VOCAB) for _ in u.token_ids]) for u in later]
     flipped = [
         Utterance(Role.AGENT if u.is_customer else Role.CUSTOMER, u.token_ids, u.label, u.sentiment)
         for u in later
     ]
     appended = [*base.utterances, utterance(rng, Role.CUSTOMER, 64), utterance(rng, Role.AGENT, 0)]
     return {
-        "tokens": Dialogue("tokens", kept + retokenised, base.satisfaction),
-        "roles": Dialogue("roles", kept + flipped, base.satisfaction),
-        "appended": Dialogue("appended", appended + [utterance(rng) for _ in range(5)], base.satisfaction),
-        "cut": Dialogue("cut", kept, base.satisfaction),
+        "same-length tokens": (Dialogue("same", kept + same_lengths, base.satisfaction), True),
+        "roles": (Dialogue("roles", kept + flipped, base.satisfaction), True),
+        "tokens": (Dialogue("tokens", kept + retokenised, base.satisfaction), False),
+        "appended": (
+            Dialogue("appended", appended + [utterance(rng) for _ in range(5)], base.satisfaction),
+            False,
+        ),
+        "cut": (Dialogue("cut", kept, base.satisfaction), False),
     }
 
 
 @pytest.mark.parametrize("vector", ["rssn", "cem"])
-def test_causal_outputs_ignore_later_utterances_bit_for_bit(vector: str) -> None:
+def test_causal_outputs_ignore_later_utterances(vector: str) -> None:
     model = tiny_model(mode="causal", utterance_vector=vector)
     assert model.is_causal
     base = dialogue(11, 14)
     t = 6
     ref = outputs_of(model, [base])
-    for name, variant in _variants(base, t).items():
+    for name, (variant, same_shapes) in _variants(base, t).items():
         out = outputs_of(model, [variant])
-        assert torch.equal(out.handoff_probs[:, : t + 1], ref.handoff_probs[:, : t + 1]), name
-        assert torch.equal(out.sentiment_probs[:, : t + 1], ref.sentiment_probs[:, : t + 1]), name
+        for field in ("handoff_probs", "sentiment_probs"):
+            assert_prefix_unchanged(
+                getattr(out, field), getattr(ref, field), t, f"{name}: {field}", same_shapes=same_shapes
+            )
 
 
 def test_faithful_mode_leaks_the_future() -> None:
@@ -207,12 +217,13 @@ def test_faithful_mode_leaks_the_future() -> None:
     base = dialogue(11, 14)
     t = 6
     ref = outputs_of(model, [base])
-    for name, variant in _variants(base, t).items():
+    for name, (variant, _) in _variants(base, t).items():
         if name == "roles":  # roles only mask query rows, so later roles alone do not leak
             continue
         out = outputs_of(model, [variant])
-        assert not torch.equal(out.handoff_probs[:, : t + 1], ref.handoff_probs[:, : t + 1]), name
-        assert not torch.equal(out.sentiment_probs[:, : t + 1], ref.sentiment_probs[:, : t + 1]), name
+        for field in ("handoff_probs", "sentiment_probs"):  # more than float rounding
+            moved = (getattr(out, field)[:, : t + 1] - getattr(ref, field)[:, : t + 1]).abs().max()
+            assert float(moved) > ROUNDING, f"{name}: {field}"
     # Even appending nothing but changing how much padding there is moves earlier outputs.
     short = outputs_of(model, [Dialogue("p", base.utterances[: t + 1])])
     assert not torch.equal(short.sentiment_probs, ref.sentiment_probs[:, : t + 1])

@@ -1,7 +1,7 @@
 """``stream_step_many`` (several conversations in one step, what the service batches) equals
 ``stream_step`` of each conversation alone: on real dialogues of different lengths that start
 at different times, so every batch mixes first utterances, later ones, customers, agents and
-an empty utterance; in float64 to 1e-9 and in float32 to 1e-6 with identical decisions."""
+an empty utterance; in float64 to 1e-9 and in float32 to 1e-5 with identical decisions."""
 
 from __future__ import annotations
 
@@ -95,7 +95,8 @@ def test_stream_step_many_equals_each_conversation_alone(
     model.eval()
     conversations = _conversations(data, model.truncation.max_utterances)
     with torch.no_grad():
-        for dtype, tolerance in ((torch.float64, 1e-9), (torch.float32, 1e-6)):
+        # float32 to 1e-5: batched products round differently on some CPUs (1.8e-6 seen on an AMD EPYC)
+        for dtype, tolerance in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
             model.to(dtype)
             alone, together = _run(model, conversations)
             for c, (a_rows, t_rows) in enumerate(zip(alone, together, strict=True)):

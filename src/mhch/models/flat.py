@@ -9,8 +9,8 @@ so the random stream is the same in both layouts.
 
 Sums over an utterance's tokens are ``index_add_`` in float64, front to back: bit-identical to the
 grid's front-to-back cumulative sum (a float32 ``cumsum`` accumulates in float64 on CPU) and, like
-it, independent of how many padding slots a row has (causal outputs stay bit-identical when a
-later, longer utterance widens the batch; tested).
+it, independent of how many padding slots a row has (so a later, longer utterance that widens the
+batch never moves a causal output through these sums; tested).
 """
 
 from __future__ import annotations

@@ -221,8 +221,8 @@ class FusedUtteranceHead(nn.Linear):
 
 def _sum_in_order(x: torch.Tensor, dim: int) -> torch.Tensor:
     """Sum along ``dim`` front to back (the last entry of a cumulative sum). A row's sum then
-    does not depend on how many zero entries pad it, unlike a vectorised ``sum``, so causal
-    outputs stay bit-identical when a later, longer utterance widens the token batch."""
+    does not depend on how many zero entries pad it, unlike a vectorised ``sum``, so a later,
+    longer utterance that widens the token batch never moves a causal output through it."""
     return x.cumsum(dim=dim).select(dim, -1)
 
 

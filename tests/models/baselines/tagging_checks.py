@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import torch
+from causality import ROUNDING, assert_prefix_unchanged
 from tagging_data import VOCAB, changed_after, dialogues, utterance
 
 from mhch.catalog import DataInfo, build_model
@@ -67,21 +68,27 @@ def train_briefly(
     return before, measured()
 
 
-def check_causal_bit_for_bit(
+def check_causal(
     model: MHCHModel, *, auxiliary: bool = False, outputs: Sequence[str] = ("handoff_probs",)
 ) -> None:
-    """Each per-utterance output in ``outputs`` at 0..t is bit-identical when the utterances
-    after t change (other tokens, roles, lengths, more of them)."""
+    """Each per-utterance output in ``outputs`` at 0..t is unchanged when the utterances after t
+    change: bit-identical when only their tokens and roles change (same shapes), equal to float
+    rounding when their lengths and number change too (tests/causality.py)."""
     model.eval()
     with torch.no_grad():
         for seed in range(2):
             ds = dialogues(10 + seed, count=4, min_len=3, max_len=8, auxiliary=auxiliary)
             out = model(batch_of(model, ds))
             for t in (0, 1, 2):
-                changed = changed_after(ds, t, seed=100 + 10 * seed + t, auxiliary=auxiliary)
-                new = model(batch_of(model, changed))
-                for name in outputs:
-                    assert torch.equal(getattr(new, name)[:, : t + 1], getattr(out, name)[:, : t + 1]), name
+                for same_shapes in (True, False):
+                    changed = changed_after(
+                        ds, t, seed=100 + 10 * seed + t, auxiliary=auxiliary, same_shapes=same_shapes
+                    )
+                    new = model(batch_of(model, changed))
+                    for name in outputs:
+                        assert_prefix_unchanged(
+                            getattr(new, name), getattr(out, name), t, name, same_shapes=same_shapes
+                        )
 
 
 def first_output_change(model: MHCHModel, *, auxiliary: bool = False) -> float:
@@ -95,7 +102,7 @@ def first_output_change(model: MHCHModel, *, auxiliary: bool = False) -> float:
 
 
 def check_faithful_sees_later_and_refuses_to_stream(model: Any, *, auxiliary: bool = False) -> None:
-    assert first_output_change(model, auxiliary=auxiliary) > 1e-6
+    assert first_output_change(model, auxiliary=auxiliary) > ROUNDING  # a leak is no rounding
     with pytest.raises(NotImplementedError, match="faithful mode is not causal; train with mode=causal"):
         model.init_stream()
 

@@ -45,12 +45,20 @@ def with_an_empty_dialogue(*, auxiliary: bool = False) -> list[Dialogue]:
     return dialogues(1, auxiliary=auxiliary) + [Dialogue("empty", empty)]
 
 
-def changed_after(ds: list[Dialogue], t: int, seed: int, *, auxiliary: bool = False) -> list[Dialogue]:
-    """Utterances 0..t kept; later ones replaced (other tokens, roles, lengths), more appended."""
+def changed_after(
+    ds: list[Dialogue], t: int, seed: int, *, auxiliary: bool = False, same_shapes: bool = False
+) -> list[Dialogue]:
+    """Utterances 0..t kept; later ones replaced (other tokens, roles, lengths), more appended.
+    ``same_shapes``: later ones get other token ids and roles at their own lengths, nothing is
+    appended, so the batch keeps its shapes (tests/causality.py says why that matters)."""
     rng = random.Random(seed)
     out = []
     for d in ds:
-        later = [utterance(rng, auxiliary=auxiliary) for _ in d.utterances[t + 1 :]]
-        extra = [utterance(rng, rng.randint(0, 9), auxiliary=auxiliary) for _ in range(rng.randint(1, 3))]
+        if same_shapes:
+            later = [utterance(rng, len(u.token_ids), auxiliary=auxiliary) for u in d.utterances[t + 1 :]]
+            extra = []
+        else:
+            later = [utterance(rng, auxiliary=auxiliary) for _ in d.utterances[t + 1 :]]
+            extra = [utterance(rng, rng.randint(0, 9), auxiliary=auxiliary) for _ in range(rng.randint(1, 3))]
         out.append(replace(d, utterances=list(d.utterances[: t + 1]) + later + extra))
     return out

@@ -12,7 +12,7 @@ import torch
 from pydantic import ValidationError
 from tagging_checks import (
     batch_of,
-    check_causal_bit_for_bit,
+    check_causal,
     check_faithful_sees_later_and_refuses_to_stream,
     check_real_batches,
     check_streaming_equals_offline,
@@ -127,8 +127,8 @@ def test_the_individual_context_reads_each_partys_own_utterances(mode: str) -> N
         assert torch.equal(individual[1, 2:], torch.zeros_like(individual[1, 2:]))  # padding
 
 
-def test_causal_outputs_ignore_later_utterances_bit_for_bit() -> None:
-    check_causal_bit_for_bit(tiny("causal", seed=4))
+def test_causal_outputs_ignore_later_utterances() -> None:
+    check_causal(tiny("causal", seed=4))
 
 
 def test_faithful_outputs_see_later_utterances_and_refuse_to_stream() -> None:

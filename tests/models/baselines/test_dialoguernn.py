@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from tagging_checks import (
     batch_of,
     check_bad_batches,
-    check_causal_bit_for_bit,
+    check_causal,
     check_faithful_sees_later_and_refuses_to_stream,
     check_real_batches,
     check_streaming_equals_offline,
@@ -133,8 +133,8 @@ def test_reverse_each_reverses_real_rows_only() -> None:
     assert torch.equal(reverse_each(reverse_each(y, torch.tensor([4, 2])), torch.tensor([4, 2])), y)
 
 
-def test_causal_outputs_ignore_later_utterances_bit_for_bit() -> None:
-    check_causal_bit_for_bit(tiny("causal", seed=4))
+def test_causal_outputs_ignore_later_utterances() -> None:
+    check_causal(tiny("causal", seed=4))
 
 
 def test_faithful_outputs_see_later_utterances_and_refuse_to_stream() -> None:

@@ -10,7 +10,7 @@ from pydantic import ValidationError
 from tagging_checks import (
     batch_of,
     check_bad_batches,
-    check_causal_bit_for_bit,
+    check_causal,
     check_faithful_sees_later_and_refuses_to_stream,
     check_real_batches,
     check_streaming_equals_offline,
@@ -114,8 +114,8 @@ def test_config_errors_name_the_field(name: str, params: dict, field: str) -> No
 @pytest.mark.parametrize(
     ("name", "params", "causal"), CAUSAL, ids=[i for i, v in zip(IDS, VARIANTS, strict=True) if v[2]]
 )
-def test_causal_outputs_ignore_later_utterances_bit_for_bit(name: str, params: dict, causal: bool) -> None:
-    check_causal_bit_for_bit(tiny(name, params, seed=4))
+def test_causal_outputs_ignore_later_utterances(name: str, params: dict, causal: bool) -> None:
+    check_causal(tiny(name, params, seed=4))
 
 
 @pytest.mark.parametrize(

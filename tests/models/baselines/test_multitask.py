@@ -10,11 +10,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from causality import ROUNDING
 from pydantic import ValidationError
 from tagging_checks import (
     batch_of,
     check_bad_batches,
-    check_causal_bit_for_bit,
+    check_causal,
     check_faithful_sees_later_and_refuses_to_stream,
     check_real_batches,
     check_streaming_equals_offline,
@@ -224,12 +225,10 @@ def test_the_trainer_names_the_dataset_that_lacks_the_labels(tmp_path: Path) -> 
 
 
 @pytest.mark.parametrize(("name", "params", "causal", "aux"), CAUSAL, ids=CAUSAL_IDS)
-def test_causal_handoff_ignores_later_utterances_bit_for_bit(
-    name: str, params: dict, causal: bool, aux: str
-) -> None:
+def test_causal_handoff_ignores_later_utterances(name: str, params: dict, causal: bool, aux: str) -> None:
     # DCR-Net's utterance sentiment is causal too
     outputs = ("handoff_probs", "sentiment_probs") if aux == "sentiment" else ("handoff_probs",)
-    check_causal_bit_for_bit(tiny(name, params, seed=4), auxiliary=True, outputs=outputs)
+    check_causal(tiny(name, params, seed=4), auxiliary=True, outputs=outputs)
 
 
 def test_dcr_net_is_causal_through_its_attention_mask() -> None:
@@ -237,7 +236,7 @@ def test_dcr_net_is_causal_through_its_attention_mask() -> None:
     co-attention reads later utterances (the causal test above would fail)."""
     model = tiny("dcr-net", {"mode": "causal"}, seed=4)
     model.is_causal = False  # forward encoders, attention over the whole dialogue
-    assert first_output_change(model, auxiliary=True) > 1e-6
+    assert first_output_change(model, auxiliary=True) > ROUNDING  # more than float rounding
 
 
 @pytest.mark.parametrize(("name", "params", "causal", "aux"), FAITHFUL, ids=FAITHFUL_IDS)
