@@ -19,6 +19,12 @@ import torch
 ROUNDING = 1e-5  # absolute, on probabilities in [0, 1]
 
 
+def prefix_gap(new: torch.Tensor, ref: torch.Tensor, t: int) -> float:
+    """The largest absolute difference between the outputs at utterances 0..t."""
+    a, b = new[:, : t + 1], ref[:, : t + 1]
+    return float((a - b).abs().max()) if a.numel() else 0.0
+
+
 def assert_prefix_unchanged(
     new: torch.Tensor, ref: torch.Tensor, t: int, what: str, *, same_shapes: bool
 ) -> None:
@@ -28,7 +34,7 @@ def assert_prefix_unchanged(
     if same_shapes:
         assert torch.equal(a, b), f"{what}: outputs up to utterance {t} are not bit-identical"
     else:
-        gap = float((a - b).abs().max()) if a.numel() else 0.0
+        gap = prefix_gap(new, ref, t)
         assert a.shape == b.shape and gap <= ROUNDING, (
             f"{what}: outputs up to utterance {t} moved by {gap:.2e}"
         )

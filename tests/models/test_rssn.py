@@ -8,7 +8,7 @@ import random
 import numpy as np
 import pytest
 import torch
-from causality import ROUNDING, assert_prefix_unchanged
+from causality import ROUNDING, assert_prefix_unchanged, prefix_gap
 
 from mhch.catalog import DataInfo, build_model, get_spec
 from mhch.data.batching import Truncation, collate
@@ -222,8 +222,7 @@ def test_faithful_mode_leaks_the_future() -> None:
             continue
         out = outputs_of(model, [variant])
         for field in ("handoff_probs", "sentiment_probs"):  # more than float rounding
-            moved = (getattr(out, field)[:, : t + 1] - getattr(ref, field)[:, : t + 1]).abs().max()
-            assert float(moved) > ROUNDING, f"{name}: {field}"
+            assert prefix_gap(getattr(out, field), getattr(ref, field), t) > ROUNDING, f"{name}: {field}"
     # Even appending nothing but changing how much padding there is moves earlier outputs.
     short = outputs_of(model, [Dialogue("p", base.utterances[: t + 1])])
     assert not torch.equal(short.sentiment_probs, ref.sentiment_probs[:, : t + 1])
