@@ -41,10 +41,14 @@ def test_like_for_like_baselines_cost_as_their_backbone() -> None:
     assert family("cem-rssn-full") == "rssn" and family("han") == "han"
 
 
-def _finished_run(out: Path, name: str, config: RunConfig, epochs: list[dict]) -> None:
+def _finished_run(
+    out: Path, name: str, config: RunConfig, epochs: list[dict], cpu: str | None = None
+) -> None:
     run = out / "runs" / name
     run.mkdir(parents=True)
     (run / "config.json").write_text(config.model_dump_json())
+    if cpu is not None:
+        (run / "meta.json").write_text(json.dumps({"environment": {"cpu": cpu}}))
     (run / "epochs.jsonl").write_text("".join(json.dumps(line) + "\n" for line in epochs))
     (run / "metrics.json").write_text("{}")
 
@@ -84,6 +88,40 @@ def test_complete_runs_in_the_output_directory_set_the_cost_of_their_setting(
     # a setting no run has measured falls back as before
     logreg = GridRun(name="d", config=RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))
     assert estimate_grid([logreg], 1, calibrated=False, measured=measured).source.startswith("table")
+
+
+def test_runs_on_this_cpu_price_the_grid_where_there_are_some(tiny_jsonl: Path, tmp_path: Path) -> None:
+    from mhch.experiments.estimate import estimate_grid, measured_costs
+    from mhch.experiments.grid import GridRun
+
+    han = RunConfig(model="han", data=str(tiny_jsonl), epochs=3, batch_size=4)
+    # two runs copied from a faster machine, one that predates the record, one made here
+    for seed, per_step, cpu in (
+        (0, 0.1, "Fast CPU"),
+        (1, 0.1, "Fast CPU"),
+        (2, 0.2, None),
+        (3, 0.5, "This CPU"),
+    ):
+        lines = [{"epoch": 1, "steps": 5, "seconds": 5 * per_step}]
+        _finished_run(tmp_path, f"han-{seed}", han.model_copy(update={"seed": seed}), lines, cpu)
+    todo = [GridRun(name="a", config=han.model_copy(update={"seed": 9}))]
+
+    here = measured_costs(tmp_path / "runs", cpu="This CPU").lookup(todo[0].config.resolved())
+    assert here is not None and here[0].runs == 1 and here[0].cost.step_seconds == pytest.approx(0.5)
+    assert here[0].machine == "on this CPU"
+    estimate = estimate_grid(
+        todo, 1, calibrated=False, measured=measured_costs(tmp_path / "runs", cpu="This CPU")
+    )
+    assert any("on this CPU (0.50 s per step)" in n for n in estimate.notes), estimate.notes
+
+    # on a third machine every run counts (median of 0.1, 0.1, 0.2, 0.5), and the note says where they ran
+    other = measured_costs(tmp_path / "runs", cpu="Slow CPU").lookup(todo[0].config.resolved())
+    assert other is not None and other[0].runs == 4 and other[0].cost.step_seconds == pytest.approx(0.15)
+    assert other[0].machine == "on another CPU (Fast CPU, This CPU; some did not record theirs)"
+    estimate = estimate_grid(
+        todo, 1, calibrated=False, measured=measured_costs(tmp_path / "runs", cpu="Slow CPU")
+    )
+    assert any("this machine may be faster or slower" in n for n in estimate.notes), estimate.notes
 
 
 def test_a_run_training_its_own_word2vec_pays_for_its_passes(tiny_jsonl: Path) -> None:

@@ -15,6 +15,7 @@ from rich.table import Table
 from mhch.experiments.estimate import GridEstimate, RunEstimate, estimate_grid, measured_costs
 from mhch.experiments.progress import format_duration
 from mhch.training.identity import config_hash, identity
+from mhch.training.rundir import cpu_model
 
 if TYPE_CHECKING:  # the runner pulls in the executors and the report
     from mhch.experiments.runner import Plan
@@ -107,7 +108,8 @@ def dry_run(
     if plan.todo:
         if calibrate:
             err.print("calibrating: timing a few training steps per model setting ...")
-        measured = measured_costs(out_dir / "runs")  # what finished runs of these settings took
+        # what finished runs of these settings took, on this CPU where some ran here
+        measured = measured_costs(out_dir / "runs", cpu=cpu_model())
         estimate = estimate_grid(
             [p.run for p in plan.todo], jobs, calibrated=calibrate, measured=measured, prepared=plan.prepared
         )

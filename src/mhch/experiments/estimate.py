@@ -21,7 +21,10 @@ per-unit costs come from one of:
 Either is overridden, setting by setting, by what complete runs already in the grid's output
 directory measured (:func:`measured_costs`): their epochs' wall time per training step
 (validation included) and their masked-LM phase, median over the runs of the same setting, or
-failing that of the same model, data, batch size and extra data with other parameters.
+failing that of the same model, data, batch size and extra data with other parameters. Where
+some of those runs started on this machine's CPU (meta.json ``environment.cpu``), only they
+count: records copied from another machine (``mhch records``) price that machine's speed, and
+the notes say so.
 """
 
 from __future__ import annotations
@@ -138,19 +141,27 @@ def _loose_key(config: RunConfig) -> str:
 
 
 @dataclass(frozen=True)
+class MeasuredCost:
+    """What complete runs of one setting cost, how many they were and where they ran."""
+
+    cost: UnitCost
+    runs: int
+    machine: str  # "on this CPU", "on another CPU (...)" or "on a CPU they did not record"
+
+
+@dataclass(frozen=True)
 class MeasuredCosts:
-    """Unit costs measured by complete runs, by :func:`_cost_key` and by :func:`_loose_key`,
-    with how many runs each comes from."""
+    """Unit costs measured by complete runs, by :func:`_cost_key` and by :func:`_loose_key`."""
 
-    exact: dict[str, tuple[UnitCost, int]]
-    loose: dict[str, tuple[UnitCost, int]]
+    exact: dict[str, MeasuredCost]
+    loose: dict[str, MeasuredCost]
 
-    def lookup(self, config: RunConfig) -> tuple[UnitCost, int, bool] | None:
-        """(cost, runs, exact setting?) for a resolved config, or None."""
+    def lookup(self, config: RunConfig) -> tuple[MeasuredCost, bool] | None:
+        """(what runs measured, exact setting?) for a resolved config, or None."""
         if (hit := self.exact.get(_cost_key(config))) is not None:
-            return hit[0], hit[1], True
+            return hit, True
         if (hit := self.loose.get(_loose_key(config))) is not None:
-            return hit[0], hit[1], False
+            return hit, False
         return None
 
 
@@ -163,12 +174,39 @@ def _measured(lines: list[dict]) -> tuple[float, float, int] | None:
     return statistics.median(per_step), sum(mlm), len(mlm)
 
 
-def measured_costs(runs_dir: Path) -> MeasuredCosts:
+def _run_cpu(run_dir: Path) -> str | None:
+    """The CPU a run started on (meta.json ``environment.cpu``; runs before it was recorded: None)."""
+    try:
+        meta = json.loads((run_dir / "meta.json").read_text(encoding="utf-8"))
+        cpu = meta["environment"]["cpu"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return cpu if isinstance(cpu, str) and cpu else None
+
+
+Sample = tuple[tuple[float, float, int], str | None]  # (_measured of one run, its CPU)
+
+
+def _where(cpus: list[str | None], cpu: str | None) -> str:
+    if cpu is not None and cpu in cpus:
+        return "on this CPU"
+    known = sorted({c for c in cpus if c is not None})
+    if not known:
+        return "on a CPU they did not record"
+    some = "" if len(known) == len(cpus) else "; some did not record theirs"
+    if cpu is None:  # the caller did not say which CPU this is
+        return f"on {', '.join(known)}{some}"
+    return f"on another CPU ({', '.join(known)}{some})"
+
+
+def measured_costs(runs_dir: Path, cpu: str | None = None) -> MeasuredCosts:
     """What the complete runs under ``runs_dir`` (``OUT/runs``) cost, per setting: the median
     over runs of each run's median seconds per training step (an epoch's wall time, validation
-    included, over its steps) and of its masked-LM phase. Unreadable records are skipped."""
-    samples: dict[str, list[tuple[float, float, int]]] = {}
-    loose: dict[str, list[tuple[float, float, int]]] = {}
+    included, over its steps) and of its masked-LM phase. Where some runs of a setting started
+    on ``cpu`` (this machine's, :func:`mhch.training.rundir.cpu_model`), only they count.
+    Unreadable records are skipped."""
+    samples: dict[str, list[Sample]] = {}
+    loose: dict[str, list[Sample]] = {}
     for run in sorted(runs_dir.glob("*/metrics.json")) if runs_dir.is_dir() else []:
         try:
             config = RunConfig.model_validate_json((run.parent / "config.json").read_text()).resolved()
@@ -177,15 +215,20 @@ def measured_costs(runs_dir: Path) -> MeasuredCosts:
         except (OSError, ValueError):
             continue
         if measured is not None:
-            samples.setdefault(_cost_key(config), []).append(measured)
-            loose.setdefault(_loose_key(config), []).append(measured)
+            sample = (measured, _run_cpu(run.parent))
+            samples.setdefault(_cost_key(config), []).append(sample)
+            loose.setdefault(_loose_key(config), []).append(sample)
 
-    def cost(values: list[tuple[float, float, int]]) -> tuple[UnitCost, int]:
+    def cost(runs: list[Sample]) -> MeasuredCost:
+        cpus = [c for _, c in runs]
+        here = [m for m, c in runs if cpu is not None and c == cpu]
+        values = here or [m for m, _ in runs]
         step = statistics.median(v[0] for v in values)
         mlm = statistics.median(v[1] for v in values)
         passes = max(v[2] for v in values)
         # validation is inside the epochs' time; the test pass is left to STARTUP_SECONDS
-        return UnitCost(step, 0.0, pretraining_seconds=mlm, pretraining_steps=passes), len(values)
+        unit = UnitCost(step, 0.0, pretraining_seconds=mlm, pretraining_steps=passes)
+        return MeasuredCost(unit, len(values), _where(cpus, cpu))
 
     return MeasuredCosts(
         exact={k: cost(v) for k, v in samples.items()}, loose={k: cost(v) for k, v in loose.items()}
@@ -361,17 +404,19 @@ def estimate_grid(
         key = _cost_key(config)
         hit = None if measured is None or key in costs else measured.lookup(config)
         if hit is not None:
-            costs[key], n, exact = hit
+            found, exact = hit
+            costs[key] = found.cost
             from_runs += 1
             mlm = (
-                f", masked-LM phase {format_duration(costs[key].pretraining_seconds)}"
-                if costs[key].pretraining_steps
+                f", masked-LM phase {format_duration(found.cost.pretraining_seconds)}"
+                if found.cost.pretraining_steps
                 else ""
             )
+            elsewhere = "" if found.machine == "on this CPU" else "; this machine may be faster or slower"
             notes.append(
-                f"{config.model} on {config.data}: measured on {n} complete run(s) of "
+                f"{config.model} on {config.data}: measured on {found.runs} complete run(s) of "
                 f"{'this setting' if exact else 'the same model, data, batch and extra data'} "
-                f"({costs[key].step_seconds:.2f} s per step{mlm})"
+                f"{found.machine} ({found.cost.step_seconds:.2f} s per step{mlm}{elsewhere})"
             )
         if key not in costs:
             if calibrated:
