@@ -47,6 +47,8 @@ def test_the_command_line_prints_both_layouts(tmp_path: Path) -> None:
         result = CliRunner().invoke(app, ["summarise", *argv])
         assert result.exit_code == 0, result.output
         assert "| dami" in result.output.lower()
+        # the plain table says which Mac.F1 it holds (the paper layout of Table 1 holds DAMI's)
+        assert ("sklearn's macro" in result.output) == (len(argv) == 1), result.output
     result = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dami"])
     assert result.exit_code == 0, result.output
     f1 = [

@@ -215,7 +215,14 @@ def table(groups: dict[Key, dict[tuple[int, int], dict]]) -> list[str]:
             f"| {data} | {vectors} | {model} | {params} | {len(values)} | {degenerate}/{len(values)} | "
             f"{', '.join(map(str, epochs))} | " + " | ".join(cells) + " |"
         )
-    return lines
+    return [*lines, "", TABLE_NOTE]
+
+
+# The report's Table 1 and ``--paper 1`` show DAMI's Mac.F1 (a few tenths apart), so say which this is.
+TABLE_NOTE = (
+    "Test metrics in %, mean ± sd (ddof = 1) over the n runs; Mac.F1 = mean of the two classes' F1 "
+    "(sklearn's macro), where the report's Table 1 and `--paper 1` give DAMI's F1 of macro P and macro R."
+)
 
 
 TESTED = ("f1", "gt_1", "ic", "auc")
