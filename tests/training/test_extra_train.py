@@ -186,6 +186,7 @@ def test_a_semi_supervised_run_trains_on_the_extra_dialogues_and_says_so(
         "utterances": sum(len(d) for d in data.extra.dialogues),  # type: ignore[union-attr]
         "vocab_size": 10075,
         "handoff_labels": "none",
+        "content_digest": load_dataset("ssa-makeup-train", corpus).details["content_digest"],
     }
     assert meta["split_sizes"]["train"] == len(data.split.train)  # the fold's own train part
     assert meta["data_info"]["vocab_size"] == 10075
@@ -196,6 +197,25 @@ def test_a_semi_supervised_run_trains_on_the_extra_dialogues_and_says_so(
     plain_dir = tmp_path / "plain"
     train_run(_config(corpus, extra_train=None, max_steps_per_epoch=1), plain_dir, progress=False)
     assert json.loads((plain_dir / "meta.json").read_text())["extra_train"] is None
+
+
+def test_what_the_slot_count_cuts_from_the_extra_dialogues_is_counted(corpus: Path, tmp_path: Path) -> None:
+    from mhch.data.batching import beyond_limit
+    from mhch.training.trainer import beyond_slots_line
+
+    run_dir = tmp_path / "run"
+    config = _config(corpus, max_steps_per_epoch=1, model_params=TINY_RSSN | {"slots": 3})
+    train_run(config, run_dir, progress=False)
+    meta = json.loads((run_dir / "meta.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    extra = prepare_data(config).extra
+    assert extra is not None
+    expected = beyond_limit(extra.dialogues, 3).as_dict()
+    assert expected["dialogues"] > 0  # the corpus has dialogues of up to 6 utterances
+    assert meta["beyond_slots"]["extra_train"] == expected
+    assert "extra_train" not in metrics["beyond_slots"]  # metrics count the tested parts only
+    line = beyond_slots_line(meta["beyond_slots"], "rssn")
+    assert line is not None and f"extra_train {expected['dialogues']} of {len(extra.dialogues)}" in line
 
 
 def test_a_run_refuses_to_resume_when_the_extra_data_changed(corpus: Path, tmp_path: Path) -> None:

@@ -31,6 +31,9 @@ class ExtraTrain:
     fingerprint: str
     vocab_size: int
     labels: str | None  # None: no handoff labels; "silver": the sentiment rule's
+    # sha256 of the derived dialogues (the fingerprint covers the inputs and the derivation's
+    # version; this the output, so a derivation change without a version bump shows)
+    content_digest: str | None = None
     # Whether the dialogues join the fine-tuning epochs (PreparedData.training_dialogues): not for
     # a masked-LM model without a user network and without silver labels (MLM corpus only).
     in_epochs: bool = True
@@ -43,6 +46,7 @@ class ExtraTrain:
             "utterances": sum(len(d) for d in self.dialogues),
             "vocab_size": self.vocab_size,
             "handoff_labels": self.labels or "none",
+            "content_digest": self.content_digest,
         }
 
 
@@ -121,6 +125,13 @@ def load_extra_train(config: RunConfig, dataset: str, split: Split) -> ExtraTrai
         with_silver_labels(dialogues) if config.extra_train_labels == "silver" else _unlabelled(dialogues)
     )
     in_epochs = get_model_spec(config.model).user_network or config.extra_train_labels is not None
+    digest = extra.details.get("content_digest") or None
     return ExtraTrain(
-        name, labelled, extra.fingerprint, int(extra.vocab_size), config.extra_train_labels, in_epochs
+        name,
+        labelled,
+        extra.fingerprint,
+        int(extra.vocab_size),
+        config.extra_train_labels,
+        in_epochs=in_epochs,
+        content_digest=digest,
     )

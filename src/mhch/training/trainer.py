@@ -241,7 +241,7 @@ def _meta(
         "word_vectors": word_vectors,  # which vectors the embedding table started from
         "selection_metric": selection_metric,
         "truncation": [truncation.max_utterances, truncation.max_tokens],
-        "beyond_slots": beyond_slots(split, model),  # docs/design/general.md D1: counted, never silent
+        "beyond_slots": beyond_slots(split, model, data),  # docs/design/general.md D1: counted, never silent
         "dami_shuffle_bug": config.dami_shuffle_bug,
         # dialogues added to the training part only (RunConfig.extra_train), or None
         "extra_train": None if data.extra is None else data.extra.to_meta(),
@@ -260,12 +260,16 @@ def _meta(
 PARTS = ("train", "validation", "test")
 
 
-def beyond_slots(split: Any, model: MHCHModel) -> dict[str, Any]:
+def beyond_slots(split: Any, model: MHCHModel, extra: PreparedData | None = None) -> dict[str, Any]:
     """What the model's slot count N leaves out of each part (docs/design/general.md D1): training
     and the papers' evaluation use each dialogue's first N utterances; recorded in meta.json
-    (all parts) and metrics.json (validation and test), and said in the progress output."""
+    (all parts) and metrics.json (validation and test), and said in the progress output. With
+    ``extra`` (the run's prepared data), the extra training dialogues that join its epochs
+    (RunConfig.extra_train) are counted too, as part ``extra_train``."""
     limit = model.truncation.max_utterances
     counts: dict[str, Any] = {part: beyond_limit(getattr(split, part), limit).as_dict() for part in PARTS}
+    if extra is not None and extra.extra is not None and extra.extra.in_epochs:
+        counts["extra_train"] = beyond_limit(extra.extra.dialogues, limit).as_dict()
     counts["limit"] = limit
     counts["scored_past_limit"] = "window" if model.is_causal and limit is not None else "no"
     return counts
@@ -273,12 +277,13 @@ def beyond_slots(split: Any, model: MHCHModel) -> dict[str, Any]:
 
 def beyond_slots_line(counts: dict[str, Any], model_name: str) -> str | None:
     """One line for the progress output when some dialogue is longer than the slot count."""
-    if not any(counts[part]["dialogues"] for part in PARTS):
+    present = [part for part in (*PARTS, "extra_train") if part in counts]
+    if not any(counts[part]["dialogues"] for part in present):
         return None
     parts = "; ".join(
         f"{part} {c['dialogues']} of {c['total_dialogues']} dialogues, {c['utterances']} utterances "
         f"({c['labelled']} labelled)"
-        for part, c in ((part, counts[part]) for part in PARTS)
+        for part, c in ((part, counts[part]) for part in present)
     )
     later = (
         "`mhch predict` and `mhch serve` score them with a sliding window (docs/design/general.md D1)"
@@ -663,7 +668,7 @@ def _run_epochs(run: _Run, progress: bool) -> None:
     steps = math.ceil(len(train) / config.batch_size)
     if config.max_steps_per_epoch is not None:
         steps = min(steps, config.max_steps_per_epoch)
-    line = beyond_slots_line(beyond_slots(run.data.split, run.model), config.model)
+    line = beyond_slots_line(beyond_slots(run.data.split, run.model, run.data), config.model)
     if progress and line is not None and run.completed_epochs < config.epochs:
         print(line, flush=True)
     with _progress(progress) as progress_bar:
@@ -697,7 +702,7 @@ def _finish(run: _Run) -> dict[str, Any]:
     metrics["validation_degenerate"] = degenerate(validation, threshold)
     # The metrics above follow the papers' cut at the slot count; what it leaves out, counted.
     counts = beyond_slots(run.data.split, run.model)
-    metrics["beyond_slots"] = {k: v for k, v in counts.items() if k != "train"}
+    metrics["beyond_slots"] = {k: v for k, v in counts.items() if k != "train"}  # the tested parts
     write_json_atomic(run.run_dir / METRICS, metrics)
     return metrics
 
