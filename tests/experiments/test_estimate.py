@@ -124,6 +124,46 @@ def test_runs_on_this_cpu_price_the_grid_where_there_are_some(tiny_jsonl: Path, 
     assert any("this machine may be faster or slower" in n for n in estimate.notes), estimate.notes
 
 
+def test_a_close_setting_on_this_cpu_beats_this_setting_on_another(tiny_jsonl: Path, tmp_path: Path) -> None:
+    from mhch.experiments.estimate import measured_costs
+
+    han = RunConfig(model="han", data=str(tiny_jsonl), epochs=3, batch_size=4)
+    causal = han.model_copy(update={"model_params": {"mode": "causal"}})
+    for name, config, per_step, cpu in (
+        ("a", han, 0.1, "Fast CPU"),
+        ("b", han, 0.1, "Fast CPU"),
+        ("c", causal, 0.5, "This CPU"),
+    ):
+        _finished_run(tmp_path, name, config, [{"epoch": 1, "steps": 5, "seconds": 5 * per_step}], cpu)
+    found = measured_costs(tmp_path / "runs", cpu="This CPU").lookup(han.resolved())
+    assert found is not None
+    cost, exact = found
+    assert (cost.cost.step_seconds, cost.runs, cost.machine, exact) == (
+        pytest.approx(0.5),
+        1,
+        "on this CPU",
+        False,
+    )
+    # elsewhere the exact setting's runs win, and every one of them recorded its CPU
+    found = measured_costs(tmp_path / "runs", cpu="Slow CPU").lookup(han.resolved())
+    assert found is not None and found[1] is True
+    assert found[0].machine == "on another CPU (Fast CPU)" and found[0].cost.step_seconds == pytest.approx(
+        0.1
+    )
+
+
+def test_the_cpu_is_named_with_its_family_model_and_stepping() -> None:
+    from mhch.training.rundir import describe_cpu
+
+    block = (
+        "vendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\nstepping\t: 1\n"
+    )
+    older = block.replace(": 26", ": 25").replace(": 2\n", ": 1\n")
+    assert describe_cpu(block + "\n" + older) == "AMD EPYC (AuthenticAMD family 26 model 2 stepping 1)"
+    assert describe_cpu(older) != describe_cpu(block)  # same model name, another generation
+    assert describe_cpu("") != ""  # no /proc/cpuinfo: the platform's name
+
+
 def test_a_run_training_its_own_word2vec_pays_for_its_passes(tiny_jsonl: Path) -> None:
     from mhch.experiments.estimate import WORD2VEC_TOKENS_PER_SECOND, UnitCost, split_sizes
     from mhch.training.word_vectors import plan_word_vectors

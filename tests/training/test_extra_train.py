@@ -230,6 +230,15 @@ def test_a_run_refuses_to_resume_when_the_extra_data_changed(corpus: Path, tmp_p
     (run_dir / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(RunConfigMismatch, match="extra training data changed"):
         train_run(config, run_dir, progress=False)
+    # the same inputs derived into other dialogues (a derivation changed without a version bump)
+    meta["extra_train"]["fingerprint"] = load_dataset("ssa-makeup-train", corpus).fingerprint
+    meta["extra_train"]["content_digest"] = "1" * 64
+    (run_dir / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(RunConfigMismatch, match="content digest 111111111111"):
+        train_run(config, run_dir, progress=False)
+    del meta["extra_train"]["content_digest"]  # a run from before the digest was recorded resumes
+    (run_dir / "meta.json").write_text(json.dumps(meta))
+    train_run(config, run_dir, progress=False)
 
 
 def test_a_finished_run_refuses_extra_data_that_changed_since(corpus: Path, tmp_path: Path) -> None:

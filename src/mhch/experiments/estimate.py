@@ -149,20 +149,57 @@ class MeasuredCost:
     machine: str  # "on this CPU", "on another CPU (...)" or "on a CPU they did not record"
 
 
+Sample = tuple[tuple[float, float, int], str | None]  # (_measured of one run, the CPU it started on)
+
+
 @dataclass(frozen=True)
 class MeasuredCosts:
-    """Unit costs measured by complete runs, by :func:`_cost_key` and by :func:`_loose_key`."""
+    """The complete runs' measurements, by :func:`_cost_key` and by :func:`_loose_key`, and the
+    CPU of this machine (None: unknown, every run counts)."""
 
-    exact: dict[str, MeasuredCost]
-    loose: dict[str, MeasuredCost]
+    exact: dict[str, list[Sample]]
+    loose: dict[str, list[Sample]]
+    cpu: str | None = None
 
     def lookup(self, config: RunConfig) -> tuple[MeasuredCost, bool] | None:
-        """(what runs measured, exact setting?) for a resolved config, or None."""
-        if (hit := self.exact.get(_cost_key(config))) is not None:
-            return hit, True
-        if (hit := self.loose.get(_loose_key(config))) is not None:
-            return hit, False
+        """(what runs measured, exact setting?) for a resolved config, or None. Runs that started
+        on this CPU come first, of this setting and then of a close one (CPUs differ more than
+        settings that share a model, data, batch and extra data), then runs anywhere."""
+        keyed = (
+            (self.exact.get(_cost_key(config), []), True),
+            (self.loose.get(_loose_key(config), []), False),
+        )
+        if self.cpu is not None:
+            for samples, exact in keyed:
+                here = [s for s in samples if s[1] == self.cpu]
+                if here:
+                    return _summarise(here, "on this CPU"), exact
+        for samples, exact in keyed:
+            if samples:
+                return _summarise(samples, _where([c for _, c in samples], self.cpu)), exact
         return None
+
+
+def _summarise(samples: list[Sample], machine: str) -> MeasuredCost:
+    values = [m for m, _ in samples]
+    step = statistics.median(v[0] for v in values)
+    mlm = statistics.median(v[1] for v in values)
+    passes = max(v[2] for v in values)
+    # validation is inside the epochs' time; the test pass is left to STARTUP_SECONDS
+    return MeasuredCost(
+        UnitCost(step, 0.0, pretraining_seconds=mlm, pretraining_steps=passes), len(values), machine
+    )
+
+
+def _where(cpus: list[str | None], cpu: str | None) -> str:
+    """Where runs that did not start on ``cpu`` (this machine's, if known) started."""
+    known = sorted({c for c in cpus if c is not None})
+    if not known:
+        return "on a CPU they did not record"
+    some = "; some did not record theirs" if None in cpus else ""
+    if cpu is None:  # the caller did not say which CPU this is
+        return f"on {', '.join(known)}{some}"
+    return f"on another CPU ({', '.join(known)}{some})"
 
 
 def _measured(lines: list[dict]) -> tuple[float, float, int] | None:
@@ -184,28 +221,13 @@ def _run_cpu(run_dir: Path) -> str | None:
     return cpu if isinstance(cpu, str) and cpu else None
 
 
-Sample = tuple[tuple[float, float, int], str | None]  # (_measured of one run, its CPU)
-
-
-def _where(cpus: list[str | None], cpu: str | None) -> str:
-    if cpu is not None and cpu in cpus:
-        return "on this CPU"
-    known = sorted({c for c in cpus if c is not None})
-    if not known:
-        return "on a CPU they did not record"
-    some = "" if len(known) == len(cpus) else "; some did not record theirs"
-    if cpu is None:  # the caller did not say which CPU this is
-        return f"on {', '.join(known)}{some}"
-    return f"on another CPU ({', '.join(known)}{some})"
-
-
 def measured_costs(runs_dir: Path, cpu: str | None = None) -> MeasuredCosts:
-    """What the complete runs under ``runs_dir`` (``OUT/runs``) cost, per setting: the median
-    over runs of each run's median seconds per training step (an epoch's wall time, validation
-    included, over its steps) and of its masked-LM phase. Where some runs of a setting started
-    on ``cpu`` (this machine's, :func:`mhch.training.rundir.cpu_model`), only they count.
-    Unreadable records are skipped."""
-    samples: dict[str, list[Sample]] = {}
+    """What the complete runs under ``runs_dir`` (``OUT/runs``) measured, per setting: each run's
+    median seconds per training step (an epoch's wall time, validation included, over its steps),
+    its masked-LM phase and the CPU it started on. :meth:`MeasuredCosts.lookup` takes the median
+    over runs, preferring those that started on ``cpu`` (this machine's,
+    :func:`mhch.training.rundir.cpu_model`). Unreadable records are skipped."""
+    exact: dict[str, list[Sample]] = {}
     loose: dict[str, list[Sample]] = {}
     for run in sorted(runs_dir.glob("*/metrics.json")) if runs_dir.is_dir() else []:
         try:
@@ -216,23 +238,9 @@ def measured_costs(runs_dir: Path, cpu: str | None = None) -> MeasuredCosts:
             continue
         if measured is not None:
             sample = (measured, _run_cpu(run.parent))
-            samples.setdefault(_cost_key(config), []).append(sample)
+            exact.setdefault(_cost_key(config), []).append(sample)
             loose.setdefault(_loose_key(config), []).append(sample)
-
-    def cost(runs: list[Sample]) -> MeasuredCost:
-        cpus = [c for _, c in runs]
-        here = [m for m, c in runs if cpu is not None and c == cpu]
-        values = here or [m for m, _ in runs]
-        step = statistics.median(v[0] for v in values)
-        mlm = statistics.median(v[1] for v in values)
-        passes = max(v[2] for v in values)
-        # validation is inside the epochs' time; the test pass is left to STARTUP_SECONDS
-        unit = UnitCost(step, 0.0, pretraining_seconds=mlm, pretraining_steps=passes)
-        return MeasuredCost(unit, len(values), _where(cpus, cpu))
-
-    return MeasuredCosts(
-        exact={k: cost(v) for k, v in samples.items()}, loose={k: cost(v) for k, v in loose.items()}
-    )
+    return MeasuredCosts(exact=exact, loose=loose, cpu=cpu)
 
 
 def table_cost(config: RunConfig) -> UnitCost | None:
@@ -415,8 +423,8 @@ def estimate_grid(
             elsewhere = "" if found.machine == "on this CPU" else "; this machine may be faster or slower"
             notes.append(
                 f"{config.model} on {config.data}: measured on {found.runs} complete run(s) of "
-                f"{'this setting' if exact else 'the same model, data, batch and extra data'} "
-                f"{found.machine} ({found.cost.step_seconds:.2f} s per step{mlm}{elsewhere})"
+                f"{'this setting' if exact else 'the same model, data, batch and extra data'} that "
+                f"started {found.machine} ({found.cost.step_seconds:.2f} s per step{mlm}{elsewhere})"
             )
         if key not in costs:
             if calibrated:

@@ -31,8 +31,8 @@ class ExtraTrain:
     fingerprint: str
     vocab_size: int
     labels: str | None  # None: no handoff labels; "silver": the sentiment rule's
-    # sha256 of the derived dialogues (the fingerprint covers the inputs and the derivation's
-    # version; this the output, so a derivation change without a version bump shows)
+    # sha256 of the derived dialogues: the fingerprint covers the inputs and the derivation's
+    # version, this the output, so a resume also refuses a derivation changed without a bump
     content_digest: str | None = None
     # Whether the dialogues join the fine-tuning epochs (PreparedData.training_dialogues): not for
     # a masked-LM model without a user network and without silver labels (MLM corpus only).

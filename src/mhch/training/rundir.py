@@ -132,15 +132,33 @@ class LoadedRun:
     metrics: dict[str, Any] | None  # test metrics when the run is complete
 
 
+_CPUINFO_FIELDS = (("cpu family", "family"), ("model", "model"), ("stepping", "stepping"))
+
+
 def cpu_model() -> str:
-    """The CPU's model name (Linux: /proc/cpuinfo), else what the platform module knows."""
+    """The CPU's model name with its vendor, family, model and stepping (Linux: /proc/cpuinfo),
+    e.g. "AMD EPYC (AuthenticAMD family 26 model 2 stepping 1)", else what the platform module
+    knows. A VM's model name alone can be as vague as "AMD EPYC" for CPUs of different
+    generations, 2x and more apart in speed (docs/benchmarks.md), so the numbers tell them apart."""
     try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
-            if line.startswith("model name"):
-                return line.partition(":")[2].strip()
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
     except OSError:
-        pass
-    return platform.processor() or platform.machine()
+        text = ""
+    return describe_cpu(text)
+
+
+def describe_cpu(cpuinfo: str) -> str:
+    """:func:`cpu_model` from the text of /proc/cpuinfo ("" where there is none)."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            break  # the first processor's block is enough
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    ids = [fields["vendor_id"]] if fields.get("vendor_id") else []
+    ids += [f"{label} {fields[key]}" for key, label in _CPUINFO_FIELDS if fields.get(key)]
+    return f"{name} ({' '.join(ids)})" if ids else name
 
 
 def environment() -> dict[str, Any]:

@@ -378,12 +378,21 @@ def _write_run_files(
                 f"{run_dir}: the data changed since this run started (fingerprint "
                 f"{saved_meta.get('data_fingerprint')} -> {data.fingerprint}); refusing to resume"
             )
-        saved_extra = (saved_meta.get("extra_train") or {}).get("fingerprint")
+        saved_record = saved_meta.get("extra_train") or {}
+        saved_extra = saved_record.get("fingerprint")
         extra = None if data.extra is None else data.extra.fingerprint
         if saved_extra != extra:
             raise RunConfigMismatch(
                 f"{run_dir}: the extra training data changed since this run started (fingerprint "
                 f"{saved_extra} -> {extra}); refusing to resume"
+            )
+        # runs that started before the digest was recorded have none to compare
+        saved_digest, digest = saved_record.get("content_digest"), getattr(data.extra, "content_digest", None)
+        if saved_digest and digest and saved_digest != digest:
+            raise RunConfigMismatch(
+                f"{run_dir}: the extra training dialogues changed since this run started (content digest "
+                f"{saved_digest[:12]} -> {digest[:12]}, same inputs, so the derivation changed); "
+                "refusing to resume"
             )
     else:
         write_json_atomic(meta_path, _meta(config, data, model_config, model, selection_metric, word_vectors))
