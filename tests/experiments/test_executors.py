@@ -68,6 +68,54 @@ def test_progress_counts_done_running_left() -> None:
     assert progress.status_line().startswith("done 2/5 (1 already complete) | running 1 | left 2")
 
 
+def test_progress_weighs_the_runs_left_by_their_expected_cost() -> None:
+    from mhch.experiments.executors import RunResult
+
+    jobs = _jobs(Path("/x"), [0, 1, 2])
+    names = [j.run_dir.name for j in jobs]
+    # a cheap run, then two that the cost model expects to take 50 times as long
+    progress = GridProgress(
+        total=3, skipped=0, jobs=1, expected=dict(zip(names, (2.0, 100.0, 100.0), strict=True))
+    )
+    assert progress.remaining_seconds() == pytest.approx(202.0)  # the model's figure before any run ends
+    progress.on_update(RunEvent("started", jobs[0]))
+    progress.on_update(RunEvent("done", jobs[0], RunResult(jobs[0], "done", seconds=4.0)))
+    # the cheap run took twice its expectation, so do the others; the mean (4 s x 2 runs) would say 8 s
+    assert progress.remaining_seconds() == pytest.approx(2 * 200.0)
+    progress.on_update(RunEvent("started", jobs[1]))
+    assert progress.remaining_seconds() == pytest.approx(
+        2 * (100.0 + 0.5 * 100.0)
+    )  # one in flight, half done
+    progress.on_update(RunEvent("failed", jobs[1], RunResult(jobs[1], "failed", error="boom")))
+    assert progress.remaining_seconds() == pytest.approx(
+        2 * 100.0
+    )  # a failed run leaves no work and no measure
+
+
+def test_the_expected_cost_of_a_resumed_run_is_what_is_left_of_it(tmp_path: Path) -> None:
+    import json
+
+    from mhch.experiments.runner import expected_seconds
+
+    spec = parse_grid(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1]\n[overrides]\nepochs = 4\n', "g.toml"
+    )
+    out = tmp_path / "out"
+    fresh = expected_seconds(plan_grid(spec, out), 1)
+    assert fresh is not None and len(fresh) == 2 and all(v > 0 for v in fresh.values())
+    first = plan_grid(spec, out).runs[0].run_dir
+    first.mkdir(parents=True)  # as if stopped after 3 of its 4 epochs
+    (first / "epochs.jsonl").write_text(
+        "".join(json.dumps({"epoch": e, "steps": 1, "seconds": 1.0}) + "\n" for e in (1, 2, 3))
+    )
+    resumed = expected_seconds(plan_grid(spec, out), 1)
+    assert resumed is not None
+    assert resumed[first.name] == pytest.approx(fresh[first.name] / 4)
+    assert resumed[plan_grid(spec, out).runs[1].run_dir.name] == pytest.approx(
+        fresh[plan_grid(spec, out).runs[1].run_dir.name]
+    )
+
+
 def test_progress_prints_one_plain_line_per_finished_run(capsys: pytest.CaptureFixture[str]) -> None:
     from mhch.experiments.executors import RunResult
 

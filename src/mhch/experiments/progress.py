@@ -1,11 +1,18 @@
 """One live progress display for a whole grid: runs done / running / left, elapsed time and
-an estimate of the time remaining (from the runs finished so far in this session). Where
-stdout is not a terminal (a log file, nohup, CI), one plain line per finished run instead."""
+an estimate of the time remaining. Where stdout is not a terminal (a log file, nohup, CI), one
+plain line per finished run instead.
+
+The estimate weighs each run by what the dry run's cost model expects of it (``expected``, from
+:func:`mhch.experiments.estimate.estimate_grid`), scaled by how the runs finished so far in this
+session compare with their expectation: a grid of 2-second logreg runs and 9-minute RSSN runs is
+not priced by their mean. Without expectations, the mean of the finished runs times the runs left.
+"""
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Mapping
 from types import TracebackType
 
 from rich.console import Console
@@ -38,8 +45,14 @@ class GridProgress:
         jobs: int,
         console: Console | None = None,
         plain_lines: bool | None = None,
+        expected: Mapping[str, float] | None = None,
     ) -> None:
         self.total = total
+        # run directory name -> the seconds the cost model expects of what is left of it
+        self.expected = dict(expected) if expected else None
+        self._started: set[str] = set()
+        self._finished: set[str] = set()
+        self._measured: list[tuple[float, float]] = []  # (seconds taken, seconds expected)
         self.skipped = skipped  # complete before this session: counted as done
         self.jobs = max(1, jobs)
         self.done = 0
@@ -60,12 +73,22 @@ class GridProgress:
         return self.total - self.skipped - self.done - self.failed - self.running
 
     def remaining_seconds(self) -> float | None:
-        """Mean time of this session's finished runs x runs still to do, spread over the workers."""
+        """The work still to do spread over the workers: the expected seconds of the runs not
+        started and half of those in flight (on average half done), times taken / expected of
+        this session's finished runs (1 before any finished); without expectations, the mean time
+        of the finished runs x the runs still to do."""
+        workers = min(self.jobs, max(1, self.left + self.running))
+        if self.expected is not None:
+            waiting = [s for name, s in self.expected.items() if name not in self._started]
+            running = [self.expected[n] for n in self._started - self._finished if n in self.expected]
+            taken, wanted = sum(t for t, _ in self._measured), sum(e for _, e in self._measured)
+            scale = taken / wanted if wanted > 0 else 1.0
+            return scale * (sum(waiting) + 0.5 * sum(running)) / workers
         if not self.run_seconds:
             return None
         mean = sum(self.run_seconds) / len(self.run_seconds)
         todo = self.left + self.running * 0.5  # runs in flight are, on average, half done
-        return mean * todo / min(self.jobs, max(1, self.left + self.running))
+        return mean * todo / workers
 
     def status_line(self) -> str:
         finished = self.skipped + self.done
@@ -81,14 +104,23 @@ class GridProgress:
         return " | ".join(parts)
 
     def on_update(self, event: RunEvent) -> None:
+        name = None if event.job is None else event.job.run_dir.name
         if event.kind == "started":
             self.running += 1
+            if name is not None:
+                self._started.add(name)
         elif event.kind in ("done", "failed"):
             self.running -= 1
+            if name is not None:
+                self._started.add(name)
+                self._finished.add(name)
             if event.kind == "done":
                 self.done += 1
                 if event.result is not None:
                     self.run_seconds.append(event.result.seconds)
+                    wanted = None if self.expected is None or name is None else self.expected.get(name)
+                    if wanted is not None and wanted > 0:
+                        self._measured.append((event.result.seconds, wanted))
             else:
                 self.failed += 1
                 if self._console is not None and event.result is not None and event.job is not None:

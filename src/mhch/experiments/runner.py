@@ -3,6 +3,7 @@ execute the rest on an executor with one progress display, then rebuild the repo
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -160,10 +161,52 @@ def execute_plan(
     for job in jobs:
         job.run_dir.parent.mkdir(parents=True, exist_ok=True)
     progress = GridProgress(
-        total=len(plan.runs), skipped=len(plan.complete), jobs=executor.jobs, console=console
+        total=len(plan.runs),
+        skipped=len(plan.complete),
+        jobs=executor.jobs,
+        console=console,
+        expected=expected_seconds(plan, executor.jobs),
     )
     with progress:
         return executor.run(jobs, progress.on_update)
+
+
+def _completed_epochs(run_dir: Path) -> int:
+    """Training epochs recorded in a partial run's epochs.jsonl (masked-LM lines are not)."""
+    try:
+        with (run_dir / EPOCHS).open(encoding="utf-8") as lines:
+            records = [json.loads(line) for line in lines if line.strip()]
+    except (OSError, ValueError):
+        return 0
+    return sum(1 for r in records if isinstance(r, dict) and "epoch" in r)
+
+
+def expected_seconds(plan: Plan, jobs: int) -> dict[str, float] | None:
+    """What the dry run's cost model (no calibration: the step-time table, or what complete runs
+    in the output directory measured, on this CPU first) expects of each run still to do, by run
+    directory name; a resumed run only its epochs left. None where it cannot say: the progress
+    display then falls back to the mean of finished runs, since an estimate must never stop a grid."""
+    from mhch.experiments.estimate import estimate_grid, measured_costs
+    from mhch.training.rundir import cpu_model
+
+    todo = plan.todo
+    if not todo:
+        return {}
+    try:
+        runs_dir = todo[0].run_dir.parent
+        measured = measured_costs(runs_dir, cpu=cpu_model())
+        estimate = estimate_grid(
+            [p.run for p in todo], jobs, calibrated=False, measured=measured, prepared=plan.prepared
+        )
+    except Exception:  # noqa: BLE001 - the display's estimate is best effort
+        return None
+    expected = {}
+    for planned, run in zip(todo, estimate.runs, strict=True):
+        left = 1.0
+        if planned.status == "partial" and run.epochs > 0:
+            left = max(0.0, 1.0 - _completed_epochs(planned.run_dir) / run.epochs)
+        expected[planned.run_dir.name] = run.seconds * left
+    return expected
 
 
 INVOCATIONS = "reproduce-log.jsonl"  # OUT/: one line per `mhch reproduce` that ran anything
