@@ -105,23 +105,26 @@ def test_runs_on_this_cpu_price_the_grid_where_there_are_some(tiny_jsonl: Path, 
         lines = [{"epoch": 1, "steps": 5, "seconds": 5 * per_step}]
         _finished_run(tmp_path, f"han-{seed}", han.model_copy(update={"seed": seed}), lines, cpu)
     todo = [GridRun(name="a", config=han.model_copy(update={"seed": 9}))]
-
-    here = measured_costs(tmp_path / "runs", cpu="This CPU").lookup(todo[0].config.resolved())
-    assert here is not None and here[0].runs == 1 and here[0].cost.step_seconds == pytest.approx(0.5)
-    assert here[0].machine == "on this CPU"
-    estimate = estimate_grid(
-        todo, 1, calibrated=False, measured=measured_costs(tmp_path / "runs", cpu="This CPU")
+    cases = (
+        ("This CPU", 1, 0.5, "on this CPU", "on this CPU (0.50 s per step)"),
+        # on a third machine every run counts (median of 0.1, 0.1, 0.2, 0.5), and the note says where they ran
+        (
+            "Slow CPU",
+            4,
+            0.15,
+            "on another CPU (Fast CPU, This CPU; some did not record theirs)",
+            "may be faster",
+        ),
     )
-    assert any("on this CPU (0.50 s per step)" in n for n in estimate.notes), estimate.notes
-
-    # on a third machine every run counts (median of 0.1, 0.1, 0.2, 0.5), and the note says where they ran
-    other = measured_costs(tmp_path / "runs", cpu="Slow CPU").lookup(todo[0].config.resolved())
-    assert other is not None and other[0].runs == 4 and other[0].cost.step_seconds == pytest.approx(0.15)
-    assert other[0].machine == "on another CPU (Fast CPU, This CPU; some did not record theirs)"
-    estimate = estimate_grid(
-        todo, 1, calibrated=False, measured=measured_costs(tmp_path / "runs", cpu="Slow CPU")
-    )
-    assert any("this machine may be faster or slower" in n for n in estimate.notes), estimate.notes
+    for cpu, runs, step, machine, note in cases:
+        measured = measured_costs(tmp_path / "runs", cpu=cpu)
+        found = measured.lookup(todo[0].config.resolved())
+        assert (
+            found is not None and found[0].runs == runs and found[0].cost.step_seconds == pytest.approx(step)
+        )
+        assert found[0].machine == machine
+        estimate = estimate_grid(todo, 1, calibrated=False, measured=measured)
+        assert any(note in n for n in estimate.notes), estimate.notes
 
 
 def test_a_close_setting_on_this_cpu_beats_this_setting_on_another(tiny_jsonl: Path, tmp_path: Path) -> None:
