@@ -3,6 +3,7 @@ paper's layout with our rows beside the paper's, ranked by F1 on both sides."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import ModuleType
 
@@ -294,3 +295,45 @@ def test_the_rank_correlation_does_not_hang_on_the_order_of_the_folders(
     for order in (["a", "b", "c"], ["b", "a", "c"]):
         lines = summarise.paper_table(summarise.load([str(tmp_path / f) for f in order]), 1, "clothing")
         assert "Kendall tau = 1.00" in lines[-1], (order, lines[-1])  # the default vectors' row
+
+
+def test_the_claims_table_says_which_of_the_papers_claims_hold(tmp_path: Path) -> None:
+    # per seed: the backbone's metrics, then CEM-RSSN(full)'s (GT-T up and IC down by about 5 points
+    # in every pair; F1 down by about 2 points, with a spread that leaves it unproven)
+    for seed, noise in enumerate((0.0, 0.01, -0.01, 0.02)):
+        base = {"gt_1": 0.60 + noise, "gt_2": 0.62 + noise, "gt_3": 0.64 + noise, "ic": 0.40 + noise}
+        write_run(tmp_path, "rssn-cem-backbone", "makeup2", seed, base | {"f1": 0.50 + noise})
+        cem = {
+            k: v + (0.05 + noise / 5 if k.startswith("gt") else -0.05 - noise / 5) for k, v in base.items()
+        }
+        write_run(
+            tmp_path, "cem-rssn-full", "makeup2", seed, cem | {"f1": 0.50 + noise + (-0.06, 0.02)[seed % 2]}
+        )
+        write_run(tmp_path, "rssn", "makeup2", seed, base | {"f1": 0.40})  # not a CEM model: no row
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--reference", "rssn-cem-backbone", "--claims"]
+    )
+    assert result.exit_code == 0, result.output
+    rows = [line for line in result.output.splitlines() if line.startswith("| makeup2") and "GT" not in line]
+    claim_rows = [r for r in rows if "yes" in r or "no:" in r]
+    assert len(claim_rows) == 1 and "cem-rssn-full" in claim_rows[0], result.output
+    cells = claim_rows[0].split(" | ")
+    assert cells[4] == "4"  # pairs
+    assert cells[5].startswith("yes: +5.") and cells[6].startswith("yes: -5.")  # GT-T rises, IC falls
+    assert cells[7].startswith("yes: -2.0") and cells[8] == "yes |"  # F1 lower, but not at p < 0.05
+    # a significant F1 loss breaks the third claim
+    for seed in range(4):
+        path = next((tmp_path / "runs").glob(f"cem-rssn-full-makeup2-fold0-seed{seed}-*")) / "metrics.json"
+        metrics = json.loads(path.read_text())
+        path.write_text(json.dumps(metrics | {"f1": metrics["f1"] - 0.10 - 0.001 * seed}))
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--reference", "rssn-cem-backbone", "--claims"]
+    )
+    row = next(
+        r
+        for r in result.output.splitlines()
+        if r.startswith("| makeup2") and "cem-rssn-full" in r and "no:" in r
+    )
+    assert row.split(" | ")[7].startswith("no: -12.") and row.endswith("| no |")
+    refused = CliRunner().invoke(app, ["summarise", str(tmp_path), "--claims"])
+    assert refused.exit_code != 0 and "--reference" in refused.output

@@ -154,6 +154,11 @@ def summarise(
     folds: list[str] | None = typer.Option(None, "--folds", help="Only these folds, e.g. 0 or 0,1."),
     paper: int | None = typer.Option(None, "--paper", help="Print the paper's Table 1 or 3 layout instead."),
     data: str | None = typer.Option(None, "--data", help="The dataset of the --paper table."),
+    with_claims: bool = typer.Option(
+        False,
+        "--claims",
+        help="With --reference: whether each CEM setting raises GT-T, lowers IC and keeps F1 (paired tests).",
+    ),
 ) -> None:
     """Mean ± sd of every setting's test metrics (AUC, degenerate runs and selected epochs included)
     as Markdown, and t-tests against a reference (no training)."""
@@ -168,6 +173,8 @@ def summarise(
         raise fail(
             "--paper prints the paper's layout, without tests: leave out --reference / --reference-setting"
         )
+    if with_claims and not reference:
+        raise fail("--claims tests the CEM settings against a --reference model; give --reference")
     incomplete: list[Path] = []
     try:
         lines = summary_lines(
@@ -178,6 +185,7 @@ def summarise(
             paper=paper,
             data=data,
             incomplete=incomplete,
+            with_claims=with_claims,
         )
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None

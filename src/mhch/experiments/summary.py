@@ -228,6 +228,21 @@ TABLE_NOTE = (
 TESTED = ("f1", "gt_1", "ic", "auc")
 
 
+def _paired(
+    runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict], metric: str
+) -> tuple[float, float, int]:
+    """(mean difference in points, two-sided paired t-test p, pairs) of runs against ref over the
+    (fold, seed) pairs both have; p is NaN under 2 pairs."""
+    shared = sorted(set(runs) & set(ref))
+    a = [runs[k][metric] for k in shared]
+    b = [ref[k][metric] for k in shared]
+    diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
+    with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
+        warnings.simplefilter("ignore", RuntimeWarning)
+        paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
+    return diff, float(paired), len(shared)
+
+
 def _test_rows(
     key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict], gap: bool = False
 ) -> list[str]:
@@ -238,12 +253,10 @@ def _test_rows(
     shared = sorted(set(runs) & set(ref))
     lines = []
     for metric in TESTED:
-        a = [runs[k][metric] for k in shared]
+        diff, paired, _ = _paired(runs, ref, metric)
         b = [ref[k][metric] for k in shared]
-        diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
         with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
             warnings.simplefilter("ignore", RuntimeWarning)
-            paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
             welch = stats.ttest_ind(
                 [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
             ).pvalue
@@ -295,6 +308,60 @@ def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> lis
         elif len(refs) == 1 and len(runs) >= 2 and len(ref := next(iter(refs.values()))) >= 2:
             lines += _test_rows(key, runs, ref)
     return lines + (["", *notes.values()] if notes else [])
+
+
+CLAIMS_ALPHA = 0.05
+GT_T = ("gt_1", "gt_2", "gt_3")
+
+
+def _is_cem(model: str) -> bool:
+    try:
+        return get_spec(model).is_cem
+    except KeyError:
+        return False
+
+
+def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
+    """The CEM paper's three claims for every CEM setting against the reference model on the same
+    data and vectors, by paired t-tests (fold, seed; two-sided, :data:`CLAIMS_ALPHA`): GT-T rises
+    (GT-I, GT-II and GT-III each higher at p < alpha), IC falls (lower at p < alpha), F1 is kept
+    (not lower at p < alpha: a test of difference, so "kept" means only that no loss was shown)."""
+    lines = [
+        f"The paper's three claims, each CEM setting against {reference} (paired t-tests by fold and seed, "
+        f"two-sided, alpha = {CLAIMS_ALPHA}; differences in points):",
+        "",
+        "| data | vectors | model | params | pairs | GT-T rises (GT-I / II / III) | IC falls | F1 kept "
+        "| all three |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, runs in sorted(groups.items()):
+        data, vectors, model, params = key
+        refs = [r for (d, v, m, _p), r in groups.items() if (d, v, m) == (data, vectors, reference)]
+        if not _is_cem(model) or len(refs) != 1:
+            continue
+        gt = [_paired(runs, refs[0], m) for m in GT_T]
+        ic_diff, ic_p, pairs = _paired(runs, refs[0], "ic")
+        f1_diff, f1_p, _ = _paired(runs, refs[0], "f1")
+        if pairs < 2:
+            continue
+        rises = all(d > 0 and p < CLAIMS_ALPHA for d, p, _ in gt)
+        falls = ic_diff < 0 and ic_p < CLAIMS_ALPHA
+        kept = not (f1_diff < 0 and f1_p < CLAIMS_ALPHA)
+        gt_cell = (
+            " / ".join(f"{d:+.1f}" for d, _, _ in gt)
+            + " (p "
+            + " / ".join(f"{p:.3f}" for _, p, _ in gt)
+            + ")"
+        )
+        lines.append(
+            f"| {data} | {vectors} | {model} | {params} | {pairs} | {'yes' if rises else 'no'}: {gt_cell} | "
+            f"{'yes' if falls else 'no'}: {ic_diff:+.1f} (p {ic_p:.3f}) | "
+            f"{'yes' if kept else 'no'}: {f1_diff:+.1f} (p {f1_p:.3f}) | "
+            f"{'yes' if rises and falls and kept else 'no'} |"
+        )
+    if len(lines) == 4:
+        return [f"note: no CEM setting here has a single {reference} setting to be tested against"]
+    return lines
 
 
 def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vectors: str) -> list[str]:
@@ -391,6 +458,7 @@ def summary_lines(
     paper: int | None = None,
     data: str | None = None,
     incomplete: list[Path] | None = None,
+    with_claims: bool = False,
 ) -> list[str]:
     """What `mhch summarise` prints: the setting table and the tests asked for, or (``paper``) the
     paper's Table 1 or 3 layout for ``data`` (by default the one of its datasets the runs are on).
@@ -420,6 +488,8 @@ def summary_lines(
         if reference not in models:
             raise SummaryError(f"--reference {reference}: no run of it here (models: {', '.join(models)})")
         lines += ["", *tests(groups, reference)]
+        if with_claims:
+            lines += ["", *claims(groups, reference)]
     if reference_setting:
         labels = sorted({(d, v) for d, v, _m, _p in groups})
         if tuple(reference_setting) not in labels:
