@@ -225,6 +225,42 @@ def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
     assert len(summarise.load([str(tmp_path)], folds={0})) == 3
 
 
+def test_a_step_is_tested_against_its_reference_when_a_sibling_setting_lengthens_its_label(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """The SSA-text rows at batch 16 and at batch 5 share their labels, so both get batch_size in
+    their params label; the batch-16 one is still tested against the batch-16 row without extra text."""
+    import json
+
+    for batch, text, f1s in (
+        (16, None, (0.40, 0.42)),
+        (16, "ssa-makeup-train", (0.45, 0.48)),
+        (5, "ssa-makeup-train", (0.30, 0.31)),
+    ):
+        for seed, f1 in enumerate(f1s):
+            run = write_run(
+                tmp_path,
+                "rssn",
+                "makeup2",
+                seed,
+                {"f1": f1},
+                word_vectors="word2vec",
+                batch_size=batch,
+                params={"t": int(text is not None)},
+            )
+            config = json.loads((run / "config.json").read_text())
+            (run / "config.json").write_text(
+                json.dumps(config | {"model_params": {}, "word2vec_extra_text": text})
+            )
+    groups = summarise.load([str(tmp_path)])
+    text_rows = sorted(k[3] for k in groups if k[1] == "word2vec+ssa-makeup-train text")
+    assert len(text_rows) == 2 and all("batch_size=" in p for p in text_rows)  # lengthened labels
+    lines = summarise.summary_lines([str(tmp_path)], reference_setting=("makeup2", "word2vec"))
+    f1_rows = [row.split(" | ") for row in lines if " | f1 | " in row]
+    assert len(f1_rows) == 1, lines  # the batch-5 row has no batch-5 reference, so it is not tested
+    assert "batch_size=16" in f1_rows[0][3] and f1_rows[0][5] == "+5.5"
+
+
 def test_the_vectors_column_names_word2vec_epochs_that_are_not_the_default(summarise: ModuleType) -> None:
     meta = {"word_vectors": {"source": "word2vec"}}
     assert summarise.vectors_label({"word_vectors": "word2vec"}, meta) == "word2vec"

@@ -146,11 +146,13 @@ def load(
     *,
     metrics_needed: tuple[str, ...] = (),
     incomplete: list[Path] | None = None,
+    fields: dict[Key, dict] | None = None,
 ) -> dict[Key, dict[tuple[int, int], dict]]:
     """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/, or OUT where it
     is one run), of ``folds`` only if given, grouped by setting: every config field that changes a
     result (:func:`mhch.training.identity.setting_fields`), so runs of two settings never pool.
-    Run directories without metrics.json are appended to ``incomplete``."""
+    Run directories without metrics.json are appended to ``incomplete``; ``fields``, where given,
+    receives each group's setting fields."""
     # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
     raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
     for out in outs:
@@ -168,9 +170,9 @@ def load(
             meta = _read(meta_path, "run metadata", ()) if meta_path.exists() else {}
             metrics = metrics | {"_causality": _causality(meta)}
             key = (data_label(config), vectors_label(config, meta), config["model"], setting_label(config))
-            fields = setting_fields(config, ignore=())
-            full = json.dumps(fields, sort_keys=True, default=str)
-            _fields, runs = raw[key].setdefault(full, (fields, {}))
+            setting = setting_fields(config, ignore=())
+            full = json.dumps(setting, sort_keys=True, default=str)
+            _fields, runs = raw[key].setdefault(full, (setting, {}))
             at = (config["fold"], config["seed"])
             if at in runs and runs[at][1] != metrics:
                 raise SummaryError(
@@ -180,10 +182,11 @@ def load(
             runs[at] = (run, metrics)
     groups: dict[Key, dict[tuple[int, int], dict]] = {}
     for key, settings in raw.items():
-        for fields, runs in settings.values():
-            groups[_distinct_key(key, fields, [f for f, _ in settings.values()])] = {
-                at: metrics for at, (_run, metrics) in runs.items()
-            }
+        for setting, runs in settings.values():
+            distinct = _distinct_key(key, setting, [f for f, _ in settings.values()])
+            groups[distinct] = {at: metrics for at, (_run, metrics) in runs.items()}
+            if fields is not None:
+                fields[distinct] = setting
     return groups
 
 
@@ -364,15 +367,47 @@ def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> li
     return lines
 
 
-def setting_tests(groups: dict[Key, dict[tuple[int, int], dict]], data: str, vectors: str) -> list[str]:
+# The fields behind the data and vectors labels: what a --reference-setting row may differ in.
+_DATA_AND_VECTOR_FIELDS = frozenset(
+    {"data", "extra_train", "extra_train_labels", "word_vectors", "word2vec_epochs", "word2vec_extra_text"}
+)
+
+
+def _reference_of(key: Key, candidates: list[Key], fields: dict[Key, dict] | None) -> Key | None:
+    """The candidate (same model, at the reference data and vectors) of ``key``'s setting: the
+    one whose fields equal its own but for data and vectors, else the one with its params label."""
+    if fields is not None and key in fields:
+
+        def rest(k: Key) -> dict:
+            return {f: v for f, v in fields.get(k, {}).items() if f not in _DATA_AND_VECTOR_FIELDS}
+
+        same = [c for c in candidates if c in fields and rest(c) == rest(key)]
+        if len(same) == 1:
+            return same[0]
+    by_label = [c for c in candidates if c[3] == key[3]]
+    return by_label[0] if len(by_label) == 1 else None
+
+
+def setting_tests(
+    groups: dict[Key, dict[tuple[int, int], dict]],
+    data: str,
+    vectors: str,
+    fields: dict[Key, dict] | None = None,
+) -> list[str]:
     """Every setting against the same model and parameters on the reference data and vectors
     (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data), with
-    the share of the gap to the paper's number each step closes, where the paper has one."""
+    the share of the gap to the paper's number each step closes, where the paper has one. With
+    ``fields`` (from :func:`load`) the reference is the setting that differs only in data and
+    vectors, even where a sibling setting (another batch size) lengthened a row's params label."""
     lines = _test_header(f"the same model on {data} / {vectors}", gap=True)
     for key, runs in sorted(groups.items()):
-        d, v, model, params = key
-        ref = groups.get((data, vectors, model, params))
-        if (d, v) != (data, vectors) and ref is not None and len(runs) >= 2 and len(ref) >= 2:
+        d, v, model, _params = key
+        if (d, v) == (data, vectors):
+            continue
+        candidates = [k for k in groups if k[:3] == (data, vectors, model)]
+        ref_key = _reference_of(key, candidates, fields)
+        ref = None if ref_key is None else groups[ref_key]
+        if ref is not None and len(runs) >= 2 and len(ref) >= 2:
             lines += _test_rows(key, runs, ref, gap=True)
     return lines
 
@@ -465,7 +500,8 @@ def summary_lines(
     A reference, a reference setting or a dataset the runs do not have is refused by name."""
     table_of = {1: TABLE1, 3: TABLE3}
     needs = () if paper is None else (table_of[paper].macro_f1_key,)
-    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete)
+    fields: dict[Key, dict] = {}
+    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete, fields=fields)
     if not groups:
         where = ", ".join(outs) + (" (those folds)" if folds is not None else "")
         raise SummaryError(f"{where}: no complete run (a run directory with metrics.json)")
@@ -498,5 +534,5 @@ def summary_lines(
                 f"--reference-setting: no run at {reference_setting[0]} / {reference_setting[1]!r} (data and "
                 f"vectors here: {listed})"
             )
-        lines += ["", *setting_tests(groups, *reference_setting)]
+        lines += ["", *setting_tests(groups, *reference_setting, fields=fields)]
     return lines
