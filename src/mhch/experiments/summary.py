@@ -38,6 +38,7 @@ from scipy import stats
 
 from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import TABLE1, TABLE3, model_label
+from mhch.experiments.records import is_cem
 from mhch.training.identity import digest, setting_fields
 
 METRICS = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
@@ -317,13 +318,6 @@ CLAIMS_ALPHA = 0.05
 GT_T = ("gt_1", "gt_2", "gt_3")
 
 
-def _is_cem(model: str) -> bool:
-    try:
-        return get_spec(model).is_cem
-    except KeyError:
-        return False
-
-
 def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
     """The CEM paper's three claims for every CEM setting against the reference model on the same
     data and vectors, by paired t-tests (fold, seed; two-sided, :data:`CLAIMS_ALPHA`): GT-T rises
@@ -340,7 +334,7 @@ def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> li
     for key, runs in sorted(groups.items()):
         data, vectors, model, params = key
         refs = [r for (d, v, m, _p), r in groups.items() if (d, v, m) == (data, vectors, reference)]
-        if not _is_cem(model) or len(refs) != 1:
+        if not is_cem(model) or len(refs) != 1:
             continue
         gt = [_paired(runs, refs[0], m) for m in GT_T]
         ic_diff, ic_p, pairs = _paired(runs, refs[0], "ic")
