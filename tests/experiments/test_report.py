@@ -316,3 +316,14 @@ def test_every_row_of_the_papers_tables_names_a_registered_model() -> None:
     for table in (TABLE1, TABLE3):
         for label, (name, _) in table.rows.items():
             assert name in model_names(), f"Table {table.number} row {label!r}: {name!r} is not registered"
+
+
+def test_a_sweep_compares_eta_c_values_on_the_folds_they_share(tmp_path: Path) -> None:
+    from mhch.experiments.records import load_runs, sweep_groups
+    from tests.experiments.fake_runs import write_run
+
+    for fold in range(3):  # the paper's eta_c on three folds, the swept value on fold 0 only
+        write_run(tmp_path, "cem-rssn-full", "makeup2", 0, {"f1": 0.4 + fold / 10}, fold=fold)
+    write_run(tmp_path, "cem-rssn-full", "makeup2", 0, {"f1": 0.3}, params={"eta_c": 0.5})
+    (sweep,) = sweep_groups(load_runs(tmp_path).records).values()
+    assert {eta: [r.fold for r in g.runs] for eta, g in sweep.items()} == {0.01: [0], 0.5: [0]}

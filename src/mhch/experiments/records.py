@@ -258,16 +258,23 @@ def main_groups(records: Iterable[RunRecord]) -> list[Group]:
 
 
 def sweep_groups(records: Iterable[RunRecord]) -> dict[tuple[str, str, str], dict[float, Group]]:
-    """(model, data, setting) -> eta_c -> group, where at least two eta_c values were run."""
+    """(model, data, setting) -> eta_c -> group, where at least two eta_c values were run. Each
+    value keeps only its runs on the folds every value has (a sweep on fold 0 beside a five-fold
+    grid at the paper's eta_c compares fold 0 with fold 0), unless the values share no fold."""
     buckets: dict[tuple[str, str, str], dict[float, list[RunRecord]]] = defaultdict(lambda: defaultdict(list))
     for r in records:
         if r.eta_c is not None:
             buckets[(r.model, r.data, r.setting)][r.eta_c].append(r)
-    return {
-        key: {eta: Group(key[0], key[1], key[2], runs) for eta, runs in sorted(by_eta.items())}
-        for key, by_eta in sorted(buckets.items())
-        if len(by_eta) >= 2
-    }
+    sweeps: dict[tuple[str, str, str], dict[float, Group]] = {}
+    for key, by_eta in sorted(buckets.items()):
+        if len(by_eta) < 2:
+            continue
+        common = set.intersection(*({r.fold for r in runs} for runs in by_eta.values()))
+        sweeps[key] = {
+            eta: Group(key[0], key[1], key[2], [r for r in runs if not common or r.fold in common])
+            for eta, runs in sorted(by_eta.items())
+        }
+    return sweeps
 
 
 def find(groups: Sequence[Group], model: str, data: str) -> list[Group]:
