@@ -124,7 +124,8 @@ def test_the_paper_layout_refuses_another_corpus(tmp_path: Path) -> None:
 
 def test_a_reference_that_is_missing_or_ambiguous_is_said(tmp_path: Path) -> None:
     for seed in (0, 1):
-        write_run(tmp_path, "hrn", "clothing", seed, {"f1": 0.4})
+        write_run(tmp_path, "hrn", "clothing", seed, {"f1": 0.4})  # batch 16
+        write_run(tmp_path, "hrn", "clothing", seed, {"f1": 0.3}, batch_size=8)
         write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5}, batch_size=16)
         write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5}, batch_size=4)
     missing = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dmai"])
@@ -132,9 +133,36 @@ def test_a_reference_that_is_missing_or_ambiguous_is_said(tmp_path: Path) -> Non
         missing.exit_code != 0 and "--reference dmai: no run of it here (models: dami, hrn)" in missing.output
     )
     two = CliRunner().invoke(app, ["summarise", str(tmp_path), "--reference", "dami"])
-    assert two.exit_code == 0 and "note: nothing on clothing / dataset was tested: dami has 2 settings" in (
+    assert two.exit_code == 0, two.output
+    f1_rows = [r.split(" | ") for r in two.output.splitlines() if " | f1 | " in r]
+    # the batch-16 row is tested against dami at batch 16; the batch-8 one has no dami to agree with
+    assert len(f1_rows) == 1 and "batch_size=16" in f1_rows[0][3] and f1_rows[0][5] == "-10.0", two.output
+    assert "dami has 2 settings there" in two.output and "none of them agree with it in batch_size" in (
         two.output
     )
+
+
+def test_the_claims_pair_each_cem_row_with_the_backbone_at_its_own_batch(tmp_path: Path) -> None:
+    """A batch-5 control beside the batch-32 grid: each CEM setting meets the backbone setting
+    that shares its batch, never the other, and nothing is skipped silently."""
+    for seed in range(3):
+        for batch, gain in ((32, 0.05), (5, -0.05)):
+            base = {"gt_1": 0.6, "gt_2": 0.62, "gt_3": 0.64, "ic": 0.4, "f1": 0.5 + batch / 1000}
+            base = {k: v + 0.01 * seed for k, v in base.items()}
+            write_run(tmp_path, "rssn-cem-backbone", "makeup2", seed, base, batch_size=batch)
+            cem = {k: v + (gain + 0.002 * seed if k.startswith("gt") else 0) for k, v in base.items()}
+            write_run(tmp_path, "cem-rssn-full", "makeup2", seed, cem, batch_size=batch)
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--reference", "rssn-cem-backbone", "--claims"]
+    )
+    assert result.exit_code == 0, result.output
+    claim_rows = [r.split(" | ") for r in result.output.splitlines() if "cem-rssn-full" in r and ": " in r]
+    by_batch = {("batch_size=5" in r[3]): r for r in claim_rows}
+    assert len(claim_rows) == 2 and set(by_batch) == {True, False}, result.output
+    assert by_batch[False][5].startswith("yes: +5.2") and by_batch[True][5].startswith("no: -4.8")
+    f1_rows = [r.split(" | ") for r in result.output.splitlines() if " | f1 | " in r]
+    assert [r[5] for r in f1_rows] == ["+0.0", "+0.0"], result.output  # each against its own batch
+    assert "note:" not in result.output
 
 
 def test_a_metric_that_is_no_number_is_named(summarise: ModuleType, tmp_path: Path) -> None:

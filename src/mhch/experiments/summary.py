@@ -148,14 +148,17 @@ def load(
     metrics_needed: tuple[str, ...] = (),
     incomplete: list[Path] | None = None,
     fields: dict[Key, dict] | None = None,
+    configs: dict[Key, dict] | None = None,
 ) -> dict[Key, dict[tuple[int, int], dict]]:
     """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/, or OUT where it
     is one run), of ``folds`` only if given, grouped by setting: every config field that changes a
     result (:func:`mhch.training.identity.setting_fields`), so runs of two settings never pool.
     Run directories without metrics.json are appended to ``incomplete``; ``fields``, where given,
-    receives each group's setting fields."""
+    receives each group's setting fields, and ``configs`` one of its runs' config.json (resolved, so
+    a field at its default has its value there)."""
     # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
     raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
+    config_of: dict[str, dict] = {}  # full setting -> a run's config
     for out in outs:
         for run in _run_dirs(out):
             if not (run / "metrics.json").exists():
@@ -174,6 +177,7 @@ def load(
             setting = setting_fields(config, ignore=())
             full = json.dumps(setting, sort_keys=True, default=str)
             _fields, runs = raw[key].setdefault(full, (setting, {}))
+            config_of.setdefault(full, config)
             at = (config["fold"], config["seed"])
             if at in runs and runs[at][1] != metrics:
                 raise SummaryError(
@@ -183,11 +187,13 @@ def load(
             runs[at] = (run, metrics)
     groups: dict[Key, dict[tuple[int, int], dict]] = {}
     for key, settings in raw.items():
-        for setting, runs in settings.values():
+        for full, (setting, runs) in settings.items():
             distinct = _distinct_key(key, setting, [f for f, _ in settings.values()])
             groups[distinct] = {at: metrics for at, (_run, metrics) in runs.items()}
             if fields is not None:
                 fields[distinct] = setting
+            if configs is not None:
+                configs[distinct] = config_of[full]
     return groups
 
 
@@ -294,33 +300,78 @@ def _test_header(against: str, gap: bool = False) -> list[str]:
     ]
 
 
-def tests(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
-    """Every setting against the reference model on the same data and vectors. Where the reference
-    has several settings there, a note line after the table says so instead of picking one."""
+def reference_for(
+    key: Key,
+    reference: str,
+    groups: dict[Key, dict[tuple[int, int], dict]],
+    fields: dict[Key, dict] | None = None,
+    configs: dict[Key, dict] | None = None,
+) -> tuple[Key | None, str | None]:
+    """The setting of the reference model that ``key`` is tested against, on its data and vectors:
+    the only one there, or, where it has several (a batch-5 control beside the batch-32 grid), the
+    one whose config agrees with ``key``'s in every field those settings differ in (model
+    parameters apart, which belong to each model). Where none or several agree (or ``fields`` and
+    ``configs`` from :func:`load` are not given), no setting is picked: (None, a note saying why)."""
+    data, vectors, model, params = key
+    candidates = sorted(k for k in groups if k[:3] == (data, vectors, reference))
+    if len(candidates) <= 1:
+        return (candidates[0] if candidates else None), None
+    listed = "; ".join(c[3] for c in candidates)
+    if fields is None or configs is None:
+        return None, (
+            f"note: nothing on {data} / {vectors} was tested: {reference} has {len(candidates)} settings "
+            f"there ({listed}); summarise their folders apart"
+        )
+    names = sorted({f for c in candidates for f in fields.get(c, {})} - {"model_params"})
+
+    def value(k: Key, name: str) -> str:
+        return json.dumps(configs.get(k, {}).get(name), sort_keys=True, default=str)
+
+    differing = [n for n in names if len({value(c, n) for c in candidates}) > 1]
+    agree = [c for c in candidates if differing and all(value(c, n) == value(key, n) for n in differing)]
+    if len(agree) == 1:
+        return agree[0], None
+    return None, (
+        f"note: {model} ({params}) on {data} / {vectors} was not tested: {reference} has {len(candidates)} "
+        f"settings there ({listed}) and {'several' if agree else 'none'} of them agree with it in "
+        f"{', '.join(differing) or 'the fields outside the model parameters'}; summarise their folders apart"
+    )
+
+
+def tests(
+    groups: dict[Key, dict[tuple[int, int], dict]],
+    reference: str,
+    fields: dict[Key, dict] | None = None,
+    configs: dict[Key, dict] | None = None,
+) -> list[str]:
+    """Every setting against the reference model on the same data and vectors (its setting there
+    by :func:`reference_for`). A row that has no such setting gets a note line after the table."""
     lines = _test_header(reference)
-    notes: dict[tuple[str, str], str] = {}
+    notes: dict[str, None] = {}
     for key, runs in sorted(groups.items()):
-        data, vectors, model, _ = key
-        if model == reference:
+        if key[2] == reference:
             continue
-        refs = {p: r for (d, v, m, p), r in groups.items() if (d, v, m) == (data, vectors, reference)}
-        if len(refs) > 1:
-            notes[(data, vectors)] = (
-                f"note: nothing on {data} / {vectors} was tested: {reference} has {len(refs)} settings there "
-                f"({'; '.join(sorted(refs))}); summarise their folders apart"
-            )
-        elif len(refs) == 1 and len(runs) >= 2 and len(ref := next(iter(refs.values()))) >= 2:
+        ref_key, note = reference_for(key, reference, groups, fields, configs)
+        if note:
+            notes[note] = None
+        elif ref_key is not None and len(runs) >= 2 and len(ref := groups[ref_key]) >= 2:
             lines += _test_rows(key, runs, ref)
-    return lines + (["", *notes.values()] if notes else [])
+    return lines + (["", *notes] if notes else [])
 
 
 CLAIMS_ALPHA = 0.05
 GT_T = ("gt_1", "gt_2", "gt_3")
 
 
-def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> list[str]:
+def claims(
+    groups: dict[Key, dict[tuple[int, int], dict]],
+    reference: str,
+    fields: dict[Key, dict] | None = None,
+    configs: dict[Key, dict] | None = None,
+) -> list[str]:
     """The CEM paper's three claims for every CEM setting against the reference model on the same
-    data and vectors, by paired t-tests (fold, seed; two-sided, :data:`CLAIMS_ALPHA`): GT-T rises
+    data and vectors (its setting there by :func:`reference_for`; a note line for a row without
+    one), by paired t-tests (fold, seed; two-sided, :data:`CLAIMS_ALPHA`): GT-T rises
     (GT-I, GT-II and GT-III each higher at p < alpha), IC falls (lower at p < alpha), F1 is kept
     (not lower at p < alpha: a test of difference, so "kept" means only that no loss was shown)."""
     lines = [
@@ -331,14 +382,20 @@ def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> li
         "| all three |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    notes: dict[str, None] = {}
     for key, runs in sorted(groups.items()):
         data, vectors, model, params = key
-        refs = [r for (d, v, m, _p), r in groups.items() if (d, v, m) == (data, vectors, reference)]
-        if not is_cem(model) or len(refs) != 1:
+        if not is_cem(model):
             continue
-        gt = [_paired(runs, refs[0], m) for m in GT_T]
-        ic_diff, ic_p, pairs = _paired(runs, refs[0], "ic")
-        f1_diff, f1_p, _ = _paired(runs, refs[0], "f1")
+        ref_key, note = reference_for(key, reference, groups, fields, configs)
+        if note:
+            notes[note] = None
+        if ref_key is None:
+            continue
+        ref = groups[ref_key]
+        gt = [_paired(runs, ref, m) for m in GT_T]
+        ic_diff, ic_p, pairs = _paired(runs, ref, "ic")
+        f1_diff, f1_p, _ = _paired(runs, ref, "f1")
         if pairs < 2:
             continue
         rises = all(d > 0 and p < CLAIMS_ALPHA for d, p, _ in gt)
@@ -357,8 +414,8 @@ def claims(groups: dict[Key, dict[tuple[int, int], dict]], reference: str) -> li
             f"{'yes' if rises and falls and kept else 'no'} |"
         )
     if len(lines) == 4:
-        return [f"note: no CEM setting here has a single {reference} setting to be tested against"]
-    return lines
+        return [f"note: no CEM setting here has a {reference} setting to be tested against", *notes]
+    return lines + (["", *notes] if notes else [])
 
 
 # The fields behind the data and vectors labels: what a --reference-setting row may differ in.
@@ -495,7 +552,8 @@ def summary_lines(
     table_of = {1: TABLE1, 3: TABLE3}
     needs = () if paper is None else (table_of[paper].macro_f1_key,)
     fields: dict[Key, dict] = {}
-    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete, fields=fields)
+    configs: dict[Key, dict] = {}
+    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete, fields=fields, configs=configs)
     if not groups:
         where = ", ".join(outs) + (" (those folds)" if folds is not None else "")
         raise SummaryError(f"{where}: no complete run (a run directory with metrics.json)")
@@ -517,9 +575,9 @@ def summary_lines(
         models = sorted({m for _d, _v, m, _p in groups})
         if reference not in models:
             raise SummaryError(f"--reference {reference}: no run of it here (models: {', '.join(models)})")
-        lines += ["", *tests(groups, reference)]
+        lines += ["", *tests(groups, reference, fields, configs)]
         if with_claims:
-            lines += ["", *claims(groups, reference)]
+            lines += ["", *claims(groups, reference, fields, configs)]
     if reference_setting:
         labels = sorted({(d, v) for d, v, _m, _p in groups})
         if tuple(reference_setting) not in labels:
