@@ -119,6 +119,11 @@ def test_figures_are_written_as_png(built: ReportResult, grid_out: Path) -> None
     assert _cells(_row(sweep, "Makeup2", "0"))[1:6] == ["0", "2", "0/2", "1", "10.0 ± 0.0"]
     assert _cells(_row(sweep, "Makeup2", "0.01"))[2:6] == ["3", "0/3", "1", "64.0 ± 0.0"]
     assert _cells(_row(sweep, "Makeup2", "1"))[2:6] == ["2", "0/2", "1", "20.0 ± 0.0"]
+    # and whether F1 moves with eta_c: 7 runs at 3 values, the values' runs equal (ANOVA F = inf)
+    f1_trend = _cells(_row(sweep, "Makeup2", "F1"))
+    rho = scipy_stats.spearmanr([0, 0, 0.01, 0.01, 0.01, 1, 1], [10, 10, 64, 64, 64, 20, 20])
+    assert f1_trend[2:6] == ["7", "3", f"{rho.statistic:+.2f}", f"{rho.pvalue:.3f}"]
+    assert f1_trend[6:8] == ["inf", "0.00e+00"]
 
 
 def test_runs_in_different_settings_are_not_pooled(tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ from mhch.experiments.stats import (
     paired_ttest,
     student_ttest,
     summarize,
+    sweep_trend,
     welch_ttest,
 )
 
@@ -77,3 +78,25 @@ def test_pvalue_formatting() -> None:
     assert format_pvalue(t) == "0.021"
     tiny = student_ttest([1.0, 1.1, 0.9, 1.0], [9.0, 9.1, 8.9, 9.0])
     assert tiny is not None and format_pvalue(tiny).endswith(tuple(f"e-{k:02d}" for k in range(4, 20)))
+
+
+def test_sweep_trend_tells_a_rising_metric_from_a_flat_one() -> None:
+    rising = {0.0: [0.3, 0.32, 0.31], 0.01: [0.4, 0.41, 0.39], 0.1: [0.5, 0.52, 0.51], 1.0: [0.6, 0.62, 0.61]}
+    trend = sweep_trend(rising)
+    assert trend is not None and trend.n == 12 and trend.values == 4
+    xs = [v for v, runs in rising.items() for _ in runs]
+    ys = [y for runs in rising.values() for y in runs]
+    assert trend.rho == pytest.approx(scipy_stats.spearmanr(xs, ys).statistic) and trend.rho > 0.9
+    assert trend.rho_pvalue < 1e-3 and trend.anova_pvalue < 1e-6
+    flat = {0.0: [0.5, 0.4, 0.6], 0.01: [0.6, 0.5, 0.4], 0.1: [0.4, 0.6, 0.5]}
+    flat_trend = sweep_trend(flat)
+    assert flat_trend is not None and flat_trend.anova_pvalue == pytest.approx(1.0)
+    assert abs(flat_trend.rho) < 0.1 and flat_trend.rho_pvalue > 0.5
+
+
+def test_sweep_trend_is_none_where_a_test_is_undefined() -> None:
+    assert sweep_trend({0.0: [0.5, 0.6], 1.0: [0.4, 0.3]}) is None  # two values: no trend across them
+    assert sweep_trend({0.0: [0.5], 0.1: [0.6], 1.0: [0.4]}) is None  # one run a value: no spread
+    assert sweep_trend({0.0: [0.5, 0.5], 0.1: [0.5], 1.0: [0.5]}) is None  # constant
+    exact = sweep_trend({0.0: [0.1, 0.1], 0.1: [0.6, 0.6], 1.0: [0.2, 0.2]})  # no spread within values
+    assert exact is not None and math.isinf(exact.anova_f) and exact.anova_pvalue == 0.0

@@ -71,6 +71,7 @@ from mhch.experiments.tables import (
     settings_table,
     short_label,
     sweep_table,
+    sweep_trend_table,
 )
 
 __all__ = ["REPORT_FILE", "RUNS_DIR", "ReportError", "ReportResult", "build_report", "load_runs"]
@@ -274,6 +275,13 @@ def _fig3_section(records: Sequence[RunRecord], out_dir: Path, written: list[Pat
         written.append(out_dir / name)
         lines += [f"### {model_label(model)}", "", f"![eta_c sweep of {model_label(model)}]({name})", ""]
         lines += [*sweep_table(per_data, FIG3_METRICS), ""]
+        lines += [
+            "Does a metric move with eta_c? Spearman's rank correlation of eta_c and the metric over the "
+            "runs (a monotone trend) and a one-way ANOVA over the values (any difference), two-sided:",
+            "",
+            *sweep_trend_table(per_data, FIG3_METRICS),
+            "",
+        ]
     return lines
 
 

@@ -99,7 +99,41 @@ def all_ttests(a: Mapping[Hashable, float], b: Mapping[Hashable, float]) -> dict
     }
 
 
+@dataclass(frozen=True)
+class Trend:
+    """Whether a metric moves with a swept value (Fig. 3's eta_c): Spearman's rank correlation
+    of value and metric over all n runs (a monotone trend), and a one-way ANOVA over the runs
+    grouped by value (any difference between the values' means). Both two-sided."""
+
+    rho: float
+    rho_pvalue: float
+    anova_f: float
+    anova_pvalue: float
+    n: int
+    values: int
+
+
+def sweep_trend(by_value: Mapping[float, Sequence[float]]) -> Trend | None:
+    """:class:`Trend` of the runs at each swept value; None where a test is undefined (fewer than
+    3 values with a run, no value with two runs, or a constant metric)."""
+    groups = {v: list(xs) for v, xs in sorted(by_value.items()) if len(xs) > 0}
+    xs = [v for v, runs in groups.items() for _ in runs]
+    ys = [y for runs in groups.values() for y in runs]
+    if len(groups) < 3 or len(ys) <= len(groups) or len(set(ys)) < 2:
+        return None
+    rho = _run(stats.spearmanr, xs, ys)
+    anova = _run(stats.f_oneway, *groups.values())
+    numbers = (float(rho.statistic), float(rho.pvalue), float(anova.statistic), float(anova.pvalue))
+    # F is infinite where every value's runs agree exactly but the values differ (p = 0, fine);
+    # NaN elsewhere (every run equal, say) means a test is undefined
+    if any(math.isnan(x) for x in numbers):
+        return None
+    return Trend(*numbers, n=len(ys), values=len(groups))
+
+
+def format_p(pvalue: float) -> str:
+    return f"{pvalue:.2e}" if pvalue < 1e-3 else f"{pvalue:.3f}"
+
+
 def format_pvalue(test: TTest | None) -> str:
-    if test is None:
-        return "n/a"
-    return f"{test.pvalue:.2e}" if test.pvalue < 1e-3 else f"{test.pvalue:.3f}"
+    return "n/a" if test is None else format_p(test.pvalue)

@@ -23,7 +23,7 @@ from mhch.experiments.paper_numbers import (
     model_label,
 )
 from mhch.experiments.records import TRAINING_FIELDS, BackboneComparison, Group, RunRecord
-from mhch.experiments.stats import Summary, TTest, all_ttests, format_pvalue
+from mhch.experiments.stats import Summary, TTest, all_ttests, format_p, format_pvalue, sweep_trend
 
 
 def fmt(summary: Summary | None) -> str:
@@ -313,6 +313,32 @@ def sweep_table(per_data: dict[str, dict[float, Group]], metrics: Sequence[str])
         for d, by_eta in per_data.items()
         for eta, g in by_eta.items()
     ]
+    return markdown_table(header, rows)
+
+
+def sweep_trend_table(per_data: dict[str, dict[float, Group]], metrics: Sequence[str]) -> list[str]:
+    """Whether each metric moves with eta_c: Spearman's rho over the runs and a one-way ANOVA over
+    the values (:func:`mhch.experiments.stats.sweep_trend`), one row per dataset and metric."""
+    header = ["Dataset", "Metric", "Runs", "eta_c values", "Spearman rho", "p", "ANOVA F", "p"]
+    rows = []
+    for d, by_eta in per_data.items():
+        for m in metrics:
+            trend = sweep_trend({eta: g.values(m) for eta, g in by_eta.items()})
+            if trend is None:
+                rows.append([dataset_label(d), METRIC_LABELS[m], "-", str(len(by_eta)), "n/a", "", "n/a", ""])
+                continue
+            rows.append(
+                [
+                    dataset_label(d),
+                    METRIC_LABELS[m],
+                    str(trend.n),
+                    str(trend.values),
+                    f"{trend.rho:+.2f}",
+                    format_p(trend.rho_pvalue),
+                    f"{trend.anova_f:.2f}",
+                    format_p(trend.anova_pvalue),
+                ]
+            )
     return markdown_table(header, rows)
 
 
