@@ -121,9 +121,13 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tiny_jsonl: Path, tmp_pa
     assert table.exit_code == 0 and "validation metrics" in table.output and "macro_f1" in table.output
 
 
-def test_cli_errors_are_one_clear_line(tiny_jsonl: Path, tmp_path: Path) -> None:
+def test_cli_errors_are_one_clear_line(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # the cases without --out would name a run directory under runs/
     runner = CliRunner()
     cases = [
+        (["train", "--model", "dammi", "--data", "synth"], "unknown model"),
         (["evaluate", str(tmp_path / "nope")], "no such run directory"),
         (
             ["train", "--model", "nope", "--data", str(tiny_jsonl), "--out", str(tmp_path / "x")],
@@ -138,7 +142,8 @@ def test_cli_errors_are_one_clear_line(tiny_jsonl: Path, tmp_path: Path) -> None
         result = runner.invoke(app, args)
         assert result.exit_code == 2, (args, result.output)
         assert needle in result.output and "Traceback" not in result.output, result.output
-    assert not (tmp_path / "x").exists()
+        assert "run directory:" not in result.output  # no directory is named that bad input never makes
+    assert not (tmp_path / "x").exists() and not (tmp_path / "runs").exists()
 
 
 LONG_EPOCHS = 5000  # far longer than a second process takes to start: it is killed, never finishes

@@ -192,6 +192,35 @@ def test_a_csv_file_is_named_as_csv_once_not_as_bad_json_per_row(tmp_path: Path)
     assert "CSV" not in validate_file(path).problems[0]
 
 
+def test_pretty_printed_dialogues_are_named_once_with_the_fix(tmp_path: Path) -> None:
+    """`jq .` output (each dialogue over many lines, token ids one per line, some of which are
+    JSON on their own) is one problem with the command that fixes it, not an error per line;
+    one pretty-printed dialogue still reads, and a list on line 1 is blamed on line 1."""
+    from mhch.data.readers import DatasetError
+    from mhch.data.registry import load_dataset
+
+    turns = [_utterance(), _utterance("agent", label="transferable")]
+    records = [{"id": f"c{i}", "utterances": turns} for i in range(3)]
+    path = tmp_path / "pretty.jsonl"
+    path.write_text("".join(json.dumps(r, indent=2) + "\n" for r in records))
+    report = validate_file(path)
+    assert report.problems == [
+        f"{path}: 3 dialogues, each written over several lines; JSON Lines needs one dialogue per line "
+        "(`jq -c . pretty.jsonl` rewrites it so), or give one JSON list of them"
+    ]
+    with pytest.raises(DatasetError, match=r"pretty.jsonl: 3 dialogues, each written over several lines"):
+        load_dataset(str(path))
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))  # the fix: the same, compact
+    assert validate_file(path).ok and len(load_dataset(str(path)).parts["all"]) == 3
+    path.write_text(json.dumps(records[0], indent=2))  # a single pretty-printed dialogue reads
+    assert validate_file(path).ok and len(load_dataset(str(path)).parts["all"]) == 1
+    path.write_text("[1, 2]\n" + json.dumps(records[0]) + "\n")  # a list first, then a record
+    (problem,) = validate_file(path).problems
+    assert problem.startswith(f"{path}:1 "), problem
+    with pytest.raises(DatasetError, match=r"pretty.jsonl:1 "):
+        load_dataset(str(path))
+
+
 def test_validate_warns_of_what_reads_but_will_surprise(tmp_path: Path) -> None:
     path = tmp_path / "logs (1).jsonl"  # a browser download's name: the " (" is no line marker
     records = [

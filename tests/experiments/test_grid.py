@@ -145,6 +145,11 @@ def test_narrowing_opens_unnamed_datasets_and_drops_a_sweep_without_its_model() 
     assert any("sweep skipped" in n for n in exp.notes)
 
 
+def test_a_model_typo_on_the_command_line_is_blamed_on_the_option() -> None:
+    with pytest.raises(GridError, match=r"^--models rssn,rsn: unknown model 'rsn'"):
+        parse_grid(GRID, "t.toml").narrowed(models=["rssn", "rsn"])
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [

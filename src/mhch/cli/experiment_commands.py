@@ -18,6 +18,10 @@ _err = Console(stderr=True, soft_wrap=True)
 _out = Console(soft_wrap=True)
 
 
+def _figures(n: int) -> str:
+    return "1 figure" if n == 1 else f"{n} figures"
+
+
 def _split(values: list[str] | None) -> list[str] | None:
     """Accept both repeated options and comma-separated lists: --seeds 0,1 --seeds 2."""
     if not values:
@@ -120,7 +124,7 @@ def reproduce(
         _err.print(f"[red]failed[/red] {failed.job.run_dir}: {escape(failed.error or '')}", highlight=False)
     built = result.report
     if built is not None:
-        _out.print(f"report: {built.path} ({built.n_runs} runs, {len(built.figures)} figures)")
+        _out.print(f"report: {built.path} ({built.n_runs} runs, {_figures(len(built.figures))})")
     if result.failed:
         raise typer.Exit(EXIT_RUNS_FAILED)
 
@@ -134,7 +138,7 @@ def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output direc
         result = build_report(out)
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None
-    _out.print(f"report: {result.path} ({result.n_runs} runs, {len(result.figures)} figures)")
+    _out.print(f"report: {result.path} ({result.n_runs} runs, {_figures(len(result.figures))})")
     if result.n_incomplete:
         _out.print(f"{result.n_incomplete} incomplete run(s) left out", highlight=False)
 

@@ -260,12 +260,15 @@ def train(
             device=device,
         )
         run_dir = out if out is not None else default_out_dir(config)
-        if out is None:  # the name carries a hash for any non-default setting: say where it went
-            _out.print(f"run directory: {run_dir}", highlight=False)
+
+        def say_where() -> None:  # the name carries a hash for any non-default setting: say where it went
+            if out is None:
+                _out.print(f"run directory: {run_dir}", highlight=False)
+
         from mhch.training.rundir import is_complete
 
         finished_before = is_complete(Path(run_dir))
-        metrics = train_run(config, run_dir, progress=not no_progress)
+        metrics = train_run(config, run_dir, progress=not no_progress, on_open=say_where)
         if finished_before:
             warn(
                 f"note: {run_dir} was already complete: these are its recorded test metrics, nothing was "

@@ -172,7 +172,7 @@ def download_dataset(
 
     Failures do not stop the other files; check each result's ``status``.
     """
-    spec = get_spec(name)
+    spec = get_spec(name, paths_too=False)
     if not spec.files:
         raise ValueError(f"dataset {name!r} has no files to download")
     wanted = None if roles is None else set(roles)
@@ -191,7 +191,7 @@ def download_dataset(
 
 def verify_dataset(name: str, data_dir: Path | str | None = None) -> list[FileResult]:
     """Check the checksum of every present file of dataset ``name``; absent files are listed too."""
-    spec = get_spec(name)
+    spec = get_spec(name, paths_too=False)
     directory = resolve_data_dir(data_dir)
     results = []
     for file in spec.files:

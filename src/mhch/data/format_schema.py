@@ -28,6 +28,8 @@ from mhch.data.readers.raw_json import (
     RAW_SENTIMENT,
     not_json_hint,
     parse_record_any,
+    pretty_printed_error,
+    pretty_printed_records,
     read_dialogue_text,
 )
 from mhch.data.schema import (
@@ -269,16 +271,21 @@ def validate_file(path: Path | str) -> ValidationReport:
     except DatasetError as err:
         report.problems.append(str(err))
         return report
+    if count := pretty_printed_records(text):
+        report.problems.append(pretty_printed_error(path, count))  # once, not an error per line
+        return report
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
             records = json.loads(text)
         except json.JSONDecodeError as err:
-            report.problems.append(f"{path}:{err.lineno}: invalid JSON ({err.msg})")
+            if err.msg != "Extra data":  # else a list on the first line, more after it: JSON Lines
+                report.problems.append(f"{path}:{err.lineno}: invalid JSON ({err.msg})")
+                return report
+        else:
+            for i, record in enumerate(records):
+                _check(report, record, f"{path}: dialogue {i}", f"{path.stem}_{i}")
             return report
-        for i, record in enumerate(records):
-            _check(report, record, f"{path}: dialogue {i}", f"{path.stem}_{i}")
-        return report
     lines = text.split("\n")
     bad_json: list[str] = []
     index = 0

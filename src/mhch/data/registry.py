@@ -252,12 +252,15 @@ def resolve_data_dir(data_dir: Path | str | None = None) -> Path:
     return DEFAULT_DATA_DIR.expanduser()
 
 
-def get_spec(name: str) -> DatasetSpec:
+def get_spec(name: str, *, paths_too: bool = True) -> DatasetSpec:
+    """A registered dataset. ``paths_too`` says, in the error for an unknown name, that a caller
+    (training, stats) also takes a dialogue file's path; download and verify do not."""
     try:
         return DATASETS[name]
     except KeyError:
         known = ", ".join(DATASETS)
-        raise ValueError(f"unknown dataset {name!r} (known: {known}; or give a .json/.jsonl path)") from None
+        hint = "; or give a .json/.jsonl path" if paths_too else ""
+        raise ValueError(f"unknown dataset {name!r} (known: {known}{hint})") from None
 
 
 def present_files(spec: DatasetSpec, data_dir: Path) -> tuple[list[DataFile], list[DataFile]]:

@@ -182,6 +182,14 @@ class GridSpec(_Strict):
             )
             if values
         }
+        if models:  # a typo here is the command line's, not the grid file's: say so
+            from mhch.catalog import get_spec
+
+            for model in models:
+                try:
+                    get_spec(model)
+                except KeyError as err:
+                    raise GridError(f"--models {','.join(models)}: {err.args[0]}") from None
         merged = self.grid.model_dump() | update
         if datasets:  # datasets asked for by name are never swapped or dropped for missing files
             merged |= {"fallback_dataset": None, "skip_missing": False}

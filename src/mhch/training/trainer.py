@@ -716,11 +716,19 @@ def _finish(run: _Run) -> dict[str, Any]:
     return metrics
 
 
-def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dict[str, Any]:
+def train_run(
+    config: RunConfig,
+    run_dir: Path,
+    *,
+    progress: bool = True,
+    on_open: Callable[[], None] | None = None,
+) -> dict[str, Any]:
     """Train (or resume, or return at once if run_dir/metrics.json exists) and return test metrics.
 
     The whole run holds the directory's writer lock (:func:`mhch.training.rundir.run_lock`): a
-    second process on the same directory fails at once instead of mixing its epochs in."""
+    second process on the same directory fails at once instead of mixing its epochs in.
+    ``on_open`` is called once the run is under way (its config, data and directory checked), so
+    a caller can say where it is without naming a directory that a bad input then never makes."""
     run_dir = Path(run_dir)
     config = config.resolved()
     created = _topmost_missing(run_dir)
@@ -731,10 +739,14 @@ def train_run(config: RunConfig, run_dir: Path, *, progress: bool = True) -> dic
             _check_saved_identity(run_dir, config)
             if is_complete(run_dir):
                 _check_finished_data(run_dir, config)
+                if on_open is not None:
+                    on_open()
                 return read_json(run_dir / METRICS, "test metrics")
             device = torch.device(config.device)
             with _deterministic(device):
                 run = _open_run(config, run_dir, device)
+                if on_open is not None:
+                    on_open()
                 _pretrain(run, progress)
                 _run_epochs(run, progress)
                 return _finish(run)

@@ -191,18 +191,57 @@ def not_json_hint(text: str) -> str:
     return ""
 
 
+def pretty_printed_records(text: str) -> int:
+    """How many JSON values the text holds one after another where its first line is not JSON on
+    its own (several dialogues pretty-printed, as `jq .` writes them); 0 for anything else, a
+    single value or a file that is valid JSON Lines included. Parses the text only where its
+    first line fails, so a well-formed file costs nothing more."""
+    first = next((line for line in text.split("\n", 64) if line.strip()), "")  # 64: enough to find it
+    if not first:
+        return 0
+    try:
+        json.loads(first)
+        return 0
+    except json.JSONDecodeError:
+        pass
+    decoder, at, count = json.JSONDecoder(), 0, 0
+    while True:
+        while at < len(text) and text[at].isspace():
+            at += 1
+        if at == len(text):
+            return count if count >= 2 else 0
+        try:
+            _value, at = decoder.raw_decode(text, at)
+        except json.JSONDecodeError:
+            return 0
+        count += 1
+
+
+def pretty_printed_error(path: Path, count: int) -> str:
+    return (
+        f"{path}: {count} dialogues, each written over several lines; JSON Lines needs one dialogue per "
+        f"line (`jq -c . {path.name}` rewrites it so), or give one JSON list of them"
+    )
+
+
 def _read(path: Path, seen: set[str]) -> list[Dialogue]:
     text = read_dialogue_text(path)
     stem = path.stem
+    if count := pretty_printed_records(text):
+        raise DatasetError(pretty_printed_error(path, count))
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
             records = json.loads(text)
         except json.JSONDecodeError as err:
-            raise DatasetError(f"{path}:{err.lineno}: invalid JSON ({err.msg})") from None
-        if not isinstance(records, list):
-            raise DatasetError(f"{path}: expected a JSON list of dialogues")
-        return [_to_dialogue(r, f"{path}: dialogue {i}", f"{stem}_{i}", seen) for i, r in enumerate(records)]
+            if err.msg != "Extra data":  # else a list on the first line, more after it: JSON Lines
+                raise DatasetError(f"{path}:{err.lineno}: invalid JSON ({err.msg})") from None
+        else:
+            if not isinstance(records, list):
+                raise DatasetError(f"{path}: expected a JSON list of dialogues")
+            return [
+                _to_dialogue(r, f"{path}: dialogue {i}", f"{stem}_{i}", seen) for i, r in enumerate(records)
+            ]
 
     dialogues: list[Dialogue] = []
     lines = text.split("\n")
