@@ -93,3 +93,23 @@ def test_dry_run_rows_keep_their_whole_model_names_on_an_80_column_terminal(tmp_
     result = CliRunner().invoke(app, args, env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
     assert "│ rssn-cem-backbone │" in result.output and "│ logreg" in result.output
+
+
+def test_a_time_budget_leaves_the_runs_that_would_end_past_it(tmp_path: Path) -> None:
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1]\n[overrides]\nepochs = 1\n',
+        encoding="utf-8",
+    )
+    runner = CliRunner()
+    args = ["reproduce", "--grid", str(grid), "--out", str(tmp_path / "o"), "--jobs", "1"]
+    forecast = runner.invoke(app, [*args, "--dry-run", "--no-calibrate", "--time-budget", "1s"])
+    assert forecast.exit_code == 0, forecast.output
+    assert "within --time-budget 0:01: 0 of the 2 runs to do would start" in forecast.output
+    short = runner.invoke(app, [*args, "--time-budget", "1s"])
+    assert short.exit_code == 0, short.output
+    assert "2 runs: 0 were already complete, 0 ran here, 0 failed, 2 not started" in short.output
+    assert "the same command again goes on with them" in short.output
+    assert not list((tmp_path / "o" / "runs").glob("*/metrics.json"))
+    bare = runner.invoke(app, [*args, "--time-budget", "90"])
+    assert bare.exit_code == 2 and "--time-budget: '90' is not a duration" in bare.output

@@ -209,3 +209,76 @@ def test_local_workers_end_with_the_grid_process(tmp_path: Path, sig: str) -> No
         for f in (tmp_path / "seed1.pid", tmp_path / "seed2.pid"):
             with contextlib.suppress(OSError, ValueError):
                 os.kill(int(f.read_text()), signal.SIGKILL)
+
+
+def test_the_budget_gate_starts_what_ends_in_time_and_asks_again_for_shorter_runs() -> None:
+    from mhch.experiments.runner import budget_gate
+
+    now = [100.0]
+    gate = budget_gate({"a": 10.0, "b": 50.0, "c": 5.0}, 30.0, clock=lambda: now[0])
+    jobs = {name: RunJob(RunConfig(model="rssn", data="synth"), Path("/x") / name) for name in "abc"}
+    assert gate(jobs["a"]) and not gate(jobs["b"]) and gate(jobs["c"])  # 50 s never fits 30
+    now[0] = 126.0  # 26 s in: 5 more would end at 31
+    assert not gate(jobs["c"])
+    now[0] = 125.0
+    assert gate(jobs["c"])  # ends at exactly 30: in time
+
+
+def test_the_dry_runs_forecast_plays_the_gate_out_on_the_estimates() -> None:
+    from mhch.experiments.runner import runs_within_budget
+
+    # 2 workers, 30 s: 10 on the first, 50 never, 5 on the second, 20 after the 5 (ends at 25)
+    assert runs_within_budget([10.0, 50.0, 5.0, 20.0], 2, 30.0) == [True, False, True, True]
+    assert runs_within_budget([10.0, 50.0, 5.0, 20.0], 1, 30.0) == [True, False, True, False]
+
+
+def test_a_job_the_gate_refuses_is_deferred_and_never_started(tmp_path: Path) -> None:
+    events: list[RunEvent] = []
+    jobs = _jobs(tmp_path, [1, 2, 3])
+    progress = GridProgress(total=3, skipped=0, jobs=2)
+
+    def record(event: RunEvent) -> None:
+        events.append(event)
+        progress.on_update(event)
+
+    results = LocalExecutor(jobs=2, worker=fake_train).run(
+        jobs, record, may_start=lambda job: job.config.seed != 2
+    )
+    assert sorted(r.job.config.seed for r in results) == [1, 3]
+    assert [e.job.config.seed for e in events if e.kind == "deferred" and e.job is not None] == [2]
+    assert (progress.done, progress.deferred, progress.left, progress.running) == (2, 1, 0, 0)
+    assert "not started (time budget) 1" in progress.status_line()
+
+
+def test_a_time_budget_too_short_for_any_run_trains_nothing(tmp_path: Path) -> None:
+    from mhch.experiments.runner import reproduce
+
+    spec = parse_grid(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1]\n[overrides]\nepochs = 4\n', "g.toml"
+    )
+    out = tmp_path / "out"
+    plan = plan_grid(spec, out)
+    executor = LocalExecutor(jobs=2, worker=fake_train)
+    result = reproduce(plan, out, executor, with_report=False, time_budget=1e-6)
+    assert result.results == [] and result.deferred == [p.run_dir for p in plan.runs]
+    # and a budget that fits everything runs everything
+    result = reproduce(plan, out, executor, with_report=False, time_budget=1e9)
+    assert len(result.results) == 2 and result.deferred == []
+
+
+@pytest.mark.parametrize(
+    ("text", "seconds"),
+    [("2h30m", 9000.0), ("90m", 5400.0), ("1.5h", 5400.0), ("45s", 45.0), ("2h 5m", 7500.0)],
+)
+def test_durations_read_as_seconds(text: str, seconds: float) -> None:
+    from mhch.experiments.progress import parse_duration
+
+    assert parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["90", "", "1w", "0m", "m"])
+def test_a_duration_without_a_unit_or_length_is_refused(text: str) -> None:
+    from mhch.experiments.progress import parse_duration
+
+    with pytest.raises(ValueError, match="duration"):
+        parse_duration(text)

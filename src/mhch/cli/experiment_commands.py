@@ -62,6 +62,12 @@ def reproduce(
         "--calibrate/--no-calibrate",
         help="Dry run: time a few real steps per model (else a rough table).",
     ),
+    time_budget: str | None = typer.Option(
+        None,
+        "--time-budget",
+        help="Start only the runs the cost model expects to end within this long, e.g. 2h30m "
+        "(the rest are left for the next call; --dry-run says how many fit).",
+    ),
 ) -> None:
     """Train a grid of model x dataset x fold x seed runs in parallel, then write the report.
 
@@ -73,11 +79,16 @@ def reproduce(
     from mhch.experiments.dryrun import dry_run as print_dry_run
     from mhch.experiments.executors import default_jobs, make_executor
     from mhch.experiments.grid import load_grid, load_profile
+    from mhch.experiments.progress import parse_duration
     from mhch.experiments.runner import plan_grid, preflight, record_invocation
     from mhch.experiments.runner import reproduce as run_grid
     from mhch.training.rundir import code_version
 
     started, code = datetime.now(UTC).isoformat(timespec="seconds"), code_version()
+    try:
+        budget = None if time_budget is None else parse_duration(time_budget)
+    except ValueError as err:
+        raise fail(f"--time-budget: {err}") from None
     try:
         spec = load_grid(grid) if grid is not None else load_profile(profile)
         spec = spec.narrowed(
@@ -97,14 +108,14 @@ def reproduce(
             _err.print(f"note: {escape(note)}", highlight=False)
         preflight(plan)  # every setting against its data, before a run trains (or is priced)
         if dry_run:
-            print_dry_run(plan, n_jobs, out_dir, calibrate=calibrate, out=_out, err=_err)
+            print_dry_run(plan, n_jobs, out_dir, calibrate=calibrate, out=_out, err=_err, time_budget=budget)
             return
         runner = make_executor(executor, jobs=n_jobs, address=address)
-        result = run_grid(plan, out_dir, runner, console=_err)
+        result = run_grid(plan, out_dir, runner, console=_err, time_budget=budget)
         if result.results:
             options = {"grid": None if grid is None else str(grid), "profile": None if grid else profile,
                        "data": data, "models": models, "folds": folds, "seeds": seeds, "jobs": n_jobs,
-                       "executor": executor, "data_dir": data_dir}  # fmt: skip
+                       "executor": executor, "data_dir": data_dir, "time_budget": time_budget}  # fmt: skip
             record_invocation(out_dir, spec, result, options, started, code)
     except typer.Exit:
         raise
@@ -117,9 +128,15 @@ def reproduce(
     ran = len(result.results)
     _out.print(
         f"{len(plan.runs)} runs: {len(plan.complete)} were already complete, {ran} ran here, "
-        f"{len(result.failed)} failed",
+        f"{len(result.failed)} failed" + (f", {len(result.deferred)} not started" if result.deferred else ""),
         highlight=False,
     )
+    if result.deferred:
+        _out.print(
+            f"{len(result.deferred)} run(s) would have ended past --time-budget {time_budget}: the same "
+            "command again goes on with them",
+            highlight=False,
+        )
     for failed in result.failed:
         _err.print(f"[red]failed[/red] {failed.job.run_dir}: {escape(failed.error or '')}", highlight=False)
     built = result.report

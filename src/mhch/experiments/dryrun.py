@@ -100,10 +100,18 @@ def plan_table(summary: PlanSummary, title: str) -> Table:
 
 
 def dry_run(
-    plan: Plan, jobs: int, out_dir: Path, *, calibrate: bool, out: Console, err: Console
+    plan: Plan,
+    jobs: int,
+    out_dir: Path,
+    *,
+    calibrate: bool,
+    out: Console,
+    err: Console,
+    time_budget: float | None = None,
 ) -> GridEstimate | None:
-    """Print the plan and its estimated cost (``out``; progress notes on ``err``); trains
-    nothing and writes nothing. Returns the estimate (None when every run is complete)."""
+    """Print the plan and its estimated cost (``out``; progress notes on ``err``), and with
+    ``time_budget`` (seconds) how many runs a call with that budget would start; trains nothing
+    and writes nothing. Returns the estimate (None when every run is complete)."""
     estimate = None
     if plan.todo:
         if calibrate:
@@ -129,4 +137,15 @@ def dry_run(
     out.print(f"estimate source: {estimate.source}", highlight=False)
     for note in estimate.notes:
         out.print(f"note: {escape(note)}", highlight=False)
+    if time_budget is not None:
+        from mhch.experiments.runner import remaining_seconds, runs_within_budget
+
+        left = remaining_seconds(plan.todo, estimate)
+        fits = runs_within_budget([left[p.run_dir.name] for p in plan.todo], jobs, time_budget)
+        work = sum(s for s, fit in zip(left.values(), fits, strict=True) if fit)
+        out.print(
+            f"within --time-budget {format_duration(time_budget)}: {sum(fits)} of the {len(plan.todo)} runs "
+            f"to do would start (about {format_duration(work)} of work), if each takes its estimate",
+            highlight=False,
+        )
     return estimate

@@ -47,15 +47,16 @@ class RunResult:
 
 @dataclass(frozen=True)
 class RunEvent:
-    """What ``on_update`` receives: a run started, finished or failed; ``tick`` events
-    (job None) only ask the display to refresh."""
+    """What ``on_update`` receives: a run started, finished or failed, or was ``deferred`` (not
+    started: ``may_start`` said no); ``tick`` events (job None) only ask the display to refresh."""
 
-    kind: Literal["started", "done", "failed", "tick"]
+    kind: Literal["started", "done", "failed", "deferred", "tick"]
     job: RunJob | None = None
     result: RunResult | None = None
 
 
 OnUpdate = Callable[[RunEvent], None]
+MayStart = Callable[[RunJob], bool]  # asked as a worker frees up: start this job now?
 Outcome = tuple[dict[str, float] | None, str | None]  # (metrics, None) or (None, error)
 _Handle = TypeVar("_Handle")  # a Future or a Ray ObjectRef
 
@@ -111,16 +112,22 @@ def _schedule(
     ready: Callable[[], Iterable[_Handle]],
     outcome: Callable[[_Handle], Outcome],
     on_update: OnUpdate | None,
+    may_start: MayStart | None = None,
 ) -> list[RunResult]:
     """The loop both executors run: keep at most ``capacity`` jobs in flight, take the ones
     ``ready`` reports finished (it waits up to a tick), record each as done or failed, and
     tick the display. ``in_flight`` belongs to the caller, which cancels what is left in it
-    when interrupted; ``submit`` starts a job, ``outcome`` reads a finished one."""
+    when interrupted; ``submit`` starts a job, ``outcome`` reads a finished one. A job that
+    ``may_start`` refuses when a worker is free for it is never started (a ``deferred`` event);
+    the ones after it are still asked, since a shorter run may fit where a long one did not."""
     results: list[RunResult] = []
     pending = list(jobs)
     while pending or in_flight:
         while pending and len(in_flight) < capacity:
             job = pending.pop(0)
+            if may_start is not None and not may_start(job):
+                _emit(on_update, RunEvent("deferred", job))
+                continue
             handle = submit(job.config.model_dump(mode="json"), str(job.run_dir))
             in_flight[handle] = (job, time.monotonic())
             _emit(on_update, RunEvent("started", job))
@@ -177,7 +184,9 @@ class LocalExecutor:
         self.jobs = max(1, jobs or default_jobs())
         self.worker = worker
 
-    def run(self, jobs: Sequence[RunJob], on_update: OnUpdate | None = None) -> list[RunResult]:
+    def run(
+        self, jobs: Sequence[RunJob], on_update: OnUpdate | None = None, may_start: MayStart | None = None
+    ) -> list[RunResult]:
         if not jobs:
             return []
         in_flight: dict[Future[Outcome], tuple[RunJob, float]] = {}
@@ -196,6 +205,7 @@ class LocalExecutor:
                 lambda: wait(in_flight, timeout=TICK_SECONDS, return_when=FIRST_COMPLETED)[0],
                 _future_outcome,
                 on_update,
+                may_start,
             )
         except BaseException:
             # Ctrl-C (or SIGINT to this process alone): queue nothing more and end the workers;
@@ -224,7 +234,9 @@ class RayExecutor:
         self.worker = worker
         self.runtime_env = runtime_env  # e.g. {"env_vars": {"PYTHONPATH": ...}} for the workers
 
-    def run(self, jobs: Sequence[RunJob], on_update: OnUpdate | None = None) -> list[RunResult]:
+    def run(
+        self, jobs: Sequence[RunJob], on_update: OnUpdate | None = None, may_start: MayStart | None = None
+    ) -> list[RunResult]:
         try:
             import ray
         except ImportError:
@@ -266,6 +278,7 @@ class RayExecutor:
                     lambda: ray.wait(list(in_flight), num_returns=1, timeout=TICK_SECONDS)[0],
                     outcome,
                     on_update,
+                    may_start,
                 )
             except BaseException:
                 for ref in in_flight:

@@ -10,6 +10,7 @@ not priced by their mean. Without expectations, the mean of the finished runs ti
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from collections.abc import Mapping
@@ -34,6 +35,23 @@ def format_duration(seconds: float | None) -> str:
     return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
 
 
+_NUMBER = r"(\d+(?:\.\d+)?)"
+_DURATION = re.compile("".join(f"(?:{_NUMBER}{unit})?" for unit in "dhms"))
+
+
+def parse_duration(text: str) -> float:
+    """Seconds of a duration written like ``2h30m``, ``90m``, ``1.5h``, ``45s`` or ``1d``; a
+    ValueError that shows the accepted forms otherwise (a bare number has no unit, so it is refused)."""
+    match = _DURATION.fullmatch("".join(text.split()).lower())  # "2h 30m" reads as 2h30m
+    if not text.strip() or match is None or not any(match.groups()):
+        raise ValueError(f"{text!r} is not a duration: write it like 2h30m, 90m, 1.5h or 45s")
+    days, hours, minutes, seconds = (float(g) if g else 0.0 for g in match.groups())
+    total = days * 86400 + hours * 3600 + minutes * 60 + seconds
+    if total <= 0:
+        raise ValueError(f"{text!r}: a duration must be longer than 0")
+    return total
+
+
 class GridProgress:
     """Receives executor events (``on_update``) and shows them; also usable without a display
     (``console=None``) to keep the counts, which the tests read."""
@@ -53,11 +71,13 @@ class GridProgress:
         self._started: set[str] = set()
         self._finished: set[str] = set()
         self._measured: list[tuple[float, float]] = []  # (seconds taken, seconds expected)
+        self._deferred: set[str] = set()
         self.skipped = skipped  # complete before this session: counted as done
         self.jobs = max(1, jobs)
         self.done = 0
         self.failed = 0
         self.running = 0
+        self.deferred = 0  # not started: they would have ended past the time budget
         self.run_seconds: list[float] = []
         self.started = time.monotonic()
         self._console = console
@@ -70,7 +90,7 @@ class GridProgress:
 
     @property
     def left(self) -> int:
-        return self.total - self.skipped - self.done - self.failed - self.running
+        return self.total - self.skipped - self.done - self.failed - self.running - self.deferred
 
     def remaining_seconds(self) -> float | None:
         """The work still to do spread over the workers: the expected seconds of the runs not
@@ -79,7 +99,8 @@ class GridProgress:
         of the finished runs x the runs still to do."""
         workers = min(self.jobs, max(1, self.left + self.running))
         if self.expected is not None:
-            waiting = [s for name, s in self.expected.items() if name not in self._started]
+            not_waiting = self._started | self._deferred
+            waiting = [s for name, s in self.expected.items() if name not in not_waiting]
             running = [self.expected[n] for n in self._started - self._finished if n in self.expected]
             taken, wanted = sum(t for t, _ in self._measured), sum(e for _, e in self._measured)
             scale = taken / wanted if wanted > 0 else 1.0
@@ -99,6 +120,8 @@ class GridProgress:
         ]
         if self.failed:
             parts.append(f"failed {self.failed}")
+        if self.deferred:
+            parts.append(f"not started (time budget) {self.deferred}")
         parts.append(f"elapsed {format_duration(time.monotonic() - self.started)}")
         parts.append(f"remaining ~{format_duration(self.remaining_seconds())}")
         return " | ".join(parts)
@@ -109,6 +132,10 @@ class GridProgress:
             self.running += 1
             if name is not None:
                 self._started.add(name)
+        elif event.kind == "deferred":
+            self.deferred += 1
+            if name is not None:
+                self._deferred.add(name)
         elif event.kind in ("done", "failed"):
             self.running -= 1
             if name is not None:

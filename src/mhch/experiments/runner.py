@@ -4,10 +4,11 @@ execute the rest on an executor with one progress display, then rebuild the repo
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 
@@ -18,6 +19,9 @@ from mhch.experiments.records import RUNS_DIR
 from mhch.experiments.report import ReportResult, build_report
 from mhch.training.data import PreparedCache, split_key
 from mhch.training.rundir import EPOCHS, META, is_complete
+
+if TYPE_CHECKING:
+    from mhch.experiments.estimate import GridEstimate
 
 
 @dataclass
@@ -49,6 +53,8 @@ class ReproduceResult:
     plan: Plan
     results: list[RunResult] = field(default_factory=list)
     report: ReportResult | None = None
+    # runs to do that were never started: they would have ended past the time budget
+    deferred: list[Path] = field(default_factory=list)
 
     @property
     def failed(self) -> list[RunResult]:
@@ -154,21 +160,61 @@ def execute_plan(
     executor: LocalExecutor | RayExecutor,
     *,
     console: Console | None = None,
+    time_budget: float | None = None,
 ) -> list[RunResult]:
-    """Train every run of the plan that is not complete; completed ones count as done."""
+    """Train every run of the plan that is not complete; completed ones count as done. With
+    ``time_budget`` (seconds), a run starts only where the cost model expects it to end within
+    that long of the call's start (:func:`budget_gate`); the others are left for a later call."""
     todo: Sequence[PlannedRun] = plan.todo
     jobs = [RunJob(config=p.run.config, run_dir=p.run_dir) for p in todo]
     for job in jobs:
         job.run_dir.parent.mkdir(parents=True, exist_ok=True)
+    expected = expected_seconds(plan, executor.jobs)
+    may_start = None
+    if time_budget is not None:
+        if expected is None:
+            raise GridError(
+                f"{plan.source}: --time-budget needs a cost estimate of each run, and the dry run's cost "
+                "model could not make one here (`mhch reproduce --dry-run` says why); run without it"
+            )
+        may_start = budget_gate(expected, time_budget)
     progress = GridProgress(
         total=len(plan.runs),
         skipped=len(plan.complete),
         jobs=executor.jobs,
         console=console,
-        expected=expected_seconds(plan, executor.jobs),
+        expected=expected,
     )
     with progress:
-        return executor.run(jobs, progress.on_update)
+        return executor.run(jobs, progress.on_update, may_start=may_start)
+
+
+def budget_gate(
+    expected: dict[str, float], budget: float, clock: Callable[[], float] = time.monotonic
+) -> Callable[[RunJob], bool]:
+    """``may_start`` for the executors: a run starts where the time since the gate was made plus
+    what the cost model expects of the run (by run directory name) fits in ``budget`` seconds."""
+    start = clock()
+
+    def may_start(job: RunJob) -> bool:
+        return clock() - start + expected.get(job.run_dir.name, 0.0) <= budget
+
+    return may_start
+
+
+def runs_within_budget(seconds: Sequence[float], jobs: int, budget: float) -> list[bool]:
+    """Which runs, in order, a grid on ``jobs`` workers would start under ``budget`` if every run
+    took what it is expected to: :func:`budget_gate`'s rule, played out on the estimates (the
+    dry run's forecast of a ``--time-budget`` call)."""
+    free = [0.0] * max(1, jobs)  # when each worker is next free
+    started = []
+    for need in seconds:
+        worker = min(range(len(free)), key=free.__getitem__)
+        fits = free[worker] + need <= budget
+        if fits:
+            free[worker] += need
+        started.append(fits)
+    return started
 
 
 def _completed_epochs(run_dir: Path) -> int:
@@ -200,6 +246,12 @@ def expected_seconds(plan: Plan, jobs: int) -> dict[str, float] | None:
         )
     except Exception:  # noqa: BLE001 - the display's estimate is best effort
         return None
+    return remaining_seconds(todo, estimate)
+
+
+def remaining_seconds(todo: Sequence[PlannedRun], estimate: GridEstimate) -> dict[str, float]:
+    """What ``estimate`` (of ``todo``'s runs, in order) expects of each, by run directory name: a
+    partial run only its epochs left."""
     expected = {}
     for planned, run in zip(todo, estimate.runs, strict=True):
         left = 1.0
@@ -252,12 +304,16 @@ def reproduce(
     *,
     console: Console | None = None,
     with_report: bool = True,
+    time_budget: float | None = None,
 ) -> ReproduceResult:
-    """Run a plan made by :func:`plan_grid` and rebuild the report of ``out_dir``."""
+    """Run a plan made by :func:`plan_grid` and rebuild the report of ``out_dir``; with
+    ``time_budget`` (seconds) only the runs expected to end within it (:func:`execute_plan`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = ReproduceResult(plan=plan)
-    result.results = execute_plan(plan, executor, console=console)
+    result.results = execute_plan(plan, executor, console=console, time_budget=time_budget)
+    ran = {r.job.run_dir for r in result.results}
+    result.deferred = [p.run_dir for p in plan.todo if p.run_dir not in ran]
     if with_report:
         result.report = build_report(out_dir)
     return result
