@@ -106,10 +106,12 @@ def test_a_time_budget_leaves_the_runs_that_would_end_past_it(tmp_path: Path) ->
     forecast = runner.invoke(app, [*args, "--dry-run", "--no-calibrate", "--time-budget", "1s"])
     assert forecast.exit_code == 0, forecast.output
     assert "within --time-budget 0:01: 0 of the 2 runs to do would start" in forecast.output
-    short = runner.invoke(app, [*args, "--time-budget", "1s"])
+    assert "2 alone take(s) longer than the budget and never start under it" in forecast.output
+    short = runner.invoke(app, [*args, "--no-calibrate", "--time-budget", "1s"])
     assert short.exit_code == 0, short.output
     assert "2 runs: 0 were already complete, 0 ran here, 0 failed, 2 not started" in short.output
-    assert "the same command again goes on with them" in short.output
+    assert "2 run(s) are expected to take longer than the whole --time-budget 1s" in short.output
+    assert "goes on with them" not in short.output  # a later call with this budget would not either
     assert not list((tmp_path / "o" / "runs").glob("*/metrics.json"))
     bare = runner.invoke(app, [*args, "--time-budget", "90"])
     assert bare.exit_code == 2 and "--time-budget: '90' is not a duration" in bare.output

@@ -194,22 +194,29 @@ def test_a_csv_file_is_named_as_csv_once_not_as_bad_json_per_row(tmp_path: Path)
 
 def test_pretty_printed_dialogues_are_named_once_with_the_fix(tmp_path: Path) -> None:
     """`jq .` output (each dialogue over many lines, token ids one per line, some of which are
-    JSON on their own) is one problem with the command that fixes it, not an error per line;
-    one pretty-printed dialogue still reads, and a list on line 1 is blamed on line 1."""
+    JSON on their own) is one problem with the command that fixes it, not an error per line,
+    whether the first record or a later one is pretty-printed; one pretty-printed dialogue
+    still reads, and a list on line 1 is blamed on line 1."""
     from mhch.data.readers import DatasetError
     from mhch.data.registry import load_dataset
 
-    turns = [_utterance(), _utterance("agent", label="transferable")]
+    turns = [{**_utterance(), "token_ids": [3, 4, 5]}, _utterance("agent", label="transferable")]
     records = [{"id": f"c{i}", "utterances": turns} for i in range(3)]
     path = tmp_path / "pretty.jsonl"
-    path.write_text("".join(json.dumps(r, indent=2) + "\n" for r in records))
-    report = validate_file(path)
-    assert report.problems == [
-        f"{path}: 3 dialogues, each written over several lines; JSON Lines needs one dialogue per line "
+    message = (
+        f"{path}: 3 JSON records, not one per line; JSON Lines needs each dialogue on a line of its own "
         "(`jq -c . pretty.jsonl` rewrites it so), or give one JSON list of them"
-    ]
-    with pytest.raises(DatasetError, match=r"pretty.jsonl: 3 dialogues, each written over several lines"):
-        load_dataset(str(path))
+    )
+    for text in (
+        "".join(json.dumps(r, indent=2) + "\n" for r in records),  # all pretty-printed
+        json.dumps(records[0]) + "\n" + json.dumps(records[1], indent=2) + "\n" + json.dumps(records[2]),
+        json.dumps(records[0]) + json.dumps(records[1]) + "\n" + json.dumps(records[2]) + "\n",  # 2 on a line
+    ):
+        path.write_text(text)
+        assert validate_file(path).problems == [message], text
+        with pytest.raises(DatasetError) as raised:
+            load_dataset(str(path))
+        assert str(raised.value) == message
     path.write_text("".join(json.dumps(r) + "\n" for r in records))  # the fix: the same, compact
     assert validate_file(path).ok and len(load_dataset(str(path)).parts["all"]) == 3
     path.write_text(json.dumps(records[0], indent=2))  # a single pretty-printed dialogue reads
@@ -218,6 +225,12 @@ def test_pretty_printed_dialogues_are_named_once_with_the_fix(tmp_path: Path) ->
     (problem,) = validate_file(path).problems
     assert problem.startswith(f"{path}:1 "), problem
     with pytest.raises(DatasetError, match=r"pretty.jsonl:1 "):
+        load_dataset(str(path))
+    # a pretty-printed list with a stray character after it: the list's own error, once
+    path.write_text(json.dumps(records, indent=2) + "\n}\n")
+    (problem,) = validate_file(path).problems
+    assert "invalid JSON (Extra data)" in problem, problem
+    with pytest.raises(DatasetError, match="invalid JSON \\(Extra data\\)"):
         load_dataset(str(path))
 
 

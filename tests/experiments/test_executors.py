@@ -110,7 +110,12 @@ def test_the_expected_cost_of_a_resumed_run_is_what_is_left_of_it(tmp_path: Path
     )
     resumed = expected_seconds(plan_grid(spec, out), 1)
     assert resumed is not None
-    assert resumed[first.name] == pytest.approx(fresh[first.name] / 4)
+    # 3 of 4 epochs are done; start-up and the test pass are still to pay (RunEstimate.seconds_left)
+    from mhch.experiments.estimate import estimate_grid
+
+    (whole, _) = estimate_grid([p.run for p in plan_grid(spec, out).runs], 1, calibrated=False).runs
+    assert resumed[first.name] == pytest.approx(fresh[first.name] - 3 * whole.epoch_seconds)
+    assert fresh[first.name] / 4 < resumed[first.name] < fresh[first.name]
     assert resumed[plan_grid(spec, out).runs[1].run_dir.name] == pytest.approx(
         fresh[plan_grid(spec, out).runs[1].run_dir.name]
     )
@@ -212,16 +217,28 @@ def test_local_workers_end_with_the_grid_process(tmp_path: Path, sig: str) -> No
 
 
 def test_the_budget_gate_starts_what_ends_in_time_and_asks_again_for_shorter_runs() -> None:
-    from mhch.experiments.runner import budget_gate
+    from mhch.experiments.runner import BudgetGate
 
     now = [100.0]
-    gate = budget_gate({"a": 10.0, "b": 50.0, "c": 5.0}, 30.0, clock=lambda: now[0])
+    gate = BudgetGate(30.0, start=100.0, expected={"a": 10.0, "b": 50.0, "c": 5.0}, clock=lambda: now[0])
     jobs = {name: RunJob(RunConfig(model="rssn", data="synth"), Path("/x") / name) for name in "abc"}
     assert gate(jobs["a"]) and not gate(jobs["b"]) and gate(jobs["c"])  # 50 s never fits 30
+    assert gate.too_long == ["b"]
     now[0] = 126.0  # 26 s in: 5 more would end at 31
-    assert not gate(jobs["c"])
+    assert not gate(jobs["c"]) and gate.too_long == ["b"]  # late, not too long
     now[0] = 125.0
     assert gate(jobs["c"])  # ends at exactly 30: in time
+
+
+def test_a_resumed_run_is_priced_by_its_epochs_left_plus_what_every_run_pays() -> None:
+    from mhch.experiments.estimate import RunEstimate
+
+    # 10 epochs of 6 s, 20 s of word2vec before epoch 1, 4 s start-up + 6 s test pass = 90 s
+    estimate = RunEstimate(run=None, epochs=10, steps_per_epoch=3, seconds=90.0, epoch_seconds=6.0,  # type: ignore[arg-type]
+                           before_first_epoch=20.0)  # fmt: skip
+    assert estimate.seconds_left(0) == 90.0
+    assert estimate.seconds_left(9) == pytest.approx(16.0)  # one epoch, start-up and test: not 9.0
+    assert estimate.seconds_left(12) == pytest.approx(10.0)
 
 
 def test_the_dry_runs_forecast_plays_the_gate_out_on_the_estimates() -> None:
@@ -251,7 +268,7 @@ def test_a_job_the_gate_refuses_is_deferred_and_never_started(tmp_path: Path) ->
 
 
 def test_a_time_budget_too_short_for_any_run_trains_nothing(tmp_path: Path) -> None:
-    from mhch.experiments.runner import reproduce
+    from mhch.experiments.runner import BudgetGate, reproduce
 
     spec = parse_grid(
         '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0, 1]\n[overrides]\nepochs = 4\n', "g.toml"
@@ -259,11 +276,13 @@ def test_a_time_budget_too_short_for_any_run_trains_nothing(tmp_path: Path) -> N
     out = tmp_path / "out"
     plan = plan_grid(spec, out)
     executor = LocalExecutor(jobs=2, worker=fake_train)
-    result = reproduce(plan, out, executor, with_report=False, time_budget=1e-6)
+    short = BudgetGate(1e-6, start=time.monotonic())
+    result = reproduce(plan, out, executor, with_report=False, gate=short)
     assert result.results == [] and result.deferred == [p.run_dir for p in plan.runs]
+    assert result.too_long == result.deferred  # each alone is longer than the budget
     # and a budget that fits everything runs everything
-    result = reproduce(plan, out, executor, with_report=False, time_budget=1e9)
-    assert len(result.results) == 2 and result.deferred == []
+    result = reproduce(plan, out, executor, with_report=False, gate=BudgetGate(1e9, start=time.monotonic()))
+    assert len(result.results) == 2 and result.deferred == [] and result.too_long == []
 
 
 @pytest.mark.parametrize(

@@ -60,7 +60,7 @@ def reproduce(
     calibrate: bool = typer.Option(
         True,
         "--calibrate/--no-calibrate",
-        help="Dry run: time a few real steps per model (else a rough table).",
+        help="Dry run and --time-budget: time a few real steps per model (else a rough table).",
     ),
     time_budget: str | None = typer.Option(
         None,
@@ -74,19 +74,20 @@ def reproduce(
     Runs whose directory is already complete are skipped, so an interrupted grid resumes
     where it stopped. The report is rebuilt from every run directory under OUT/runs/.
     """
+    import time
     from datetime import UTC, datetime
 
     from mhch.experiments.dryrun import dry_run as print_dry_run
     from mhch.experiments.executors import default_jobs, make_executor
     from mhch.experiments.grid import load_grid, load_profile
     from mhch.experiments.progress import parse_duration
-    from mhch.experiments.runner import plan_grid, preflight, record_invocation
+    from mhch.experiments.runner import BudgetGate, plan_grid, preflight, record_invocation
     from mhch.experiments.runner import reproduce as run_grid
     from mhch.training.rundir import code_version
 
     started, code = datetime.now(UTC).isoformat(timespec="seconds"), code_version()
-    try:
-        budget = None if time_budget is None else parse_duration(time_budget)
+    try:  # the budget's clock starts with the call: planning and checks count against it
+        gate = None if time_budget is None else BudgetGate(parse_duration(time_budget), time.monotonic())
     except ValueError as err:
         raise fail(f"--time-budget: {err}") from None
     try:
@@ -108,10 +109,13 @@ def reproduce(
             _err.print(f"note: {escape(note)}", highlight=False)
         preflight(plan)  # every setting against its data, before a run trains (or is priced)
         if dry_run:
+            budget = None if gate is None else gate.budget
             print_dry_run(plan, n_jobs, out_dir, calibrate=calibrate, out=_out, err=_err, time_budget=budget)
             return
         runner = make_executor(executor, jobs=n_jobs, address=address)
-        result = run_grid(plan, out_dir, runner, console=_err, time_budget=budget)
+        if gate is not None and calibrate:
+            _err.print("calibrating: timing a few training steps per model setting for --time-budget ...")
+        result = run_grid(plan, out_dir, runner, console=_err, gate=gate, calibrate=calibrate)
         if result.results:
             options = {"grid": None if grid is None else str(grid), "profile": None if grid else profile,
                        "data": data, "models": models, "folds": folds, "seeds": seeds, "jobs": n_jobs,
@@ -131,10 +135,17 @@ def reproduce(
         f"{len(result.failed)} failed" + (f", {len(result.deferred)} not started" if result.deferred else ""),
         highlight=False,
     )
-    if result.deferred:
+    waiting = len(result.deferred) - len(result.too_long)
+    if waiting:
         _out.print(
-            f"{len(result.deferred)} run(s) would have ended past --time-budget {time_budget}: the same "
-            "command again goes on with them",
+            f"{waiting} run(s) would have ended past --time-budget {time_budget}: the same command again "
+            "goes on with them",
+            highlight=False,
+        )
+    if result.too_long:
+        _out.print(
+            f"{len(result.too_long)} run(s) are expected to take longer than the whole --time-budget "
+            f"{time_budget} and never start under it: give them a longer budget, or none",
             highlight=False,
         )
     for failed in result.failed:

@@ -26,10 +26,11 @@ from mhch.data.readers.raw_json import (
     RAW_ROLES,
     RAW_SATISFACTION,
     RAW_SENTIMENT,
+    concatenated_error,
+    concatenated_records,
+    list_then_more,
     not_json_hint,
     parse_record_any,
-    pretty_printed_error,
-    pretty_printed_records,
     read_dialogue_text,
 )
 from mhch.data.schema import (
@@ -271,15 +272,12 @@ def validate_file(path: Path | str) -> ValidationReport:
     except DatasetError as err:
         report.problems.append(str(err))
         return report
-    if count := pretty_printed_records(text):
-        report.problems.append(pretty_printed_error(path, count))  # once, not an error per line
-        return report
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
             records = json.loads(text)
         except json.JSONDecodeError as err:
-            if err.msg != "Extra data":  # else a list on the first line, more after it: JSON Lines
+            if not list_then_more(text, err):
                 report.problems.append(f"{path}:{err.lineno}: invalid JSON ({err.msg})")
                 return report
         else:
@@ -299,16 +297,22 @@ def validate_file(path: Path | str) -> ValidationReport:
             continue
         _check(report, record, f"{path}:{number} (dialogue {index})", f"{path.stem}_{index}")
         index += 1
-    if bad_json and report.records == 0:
-        try:  # not JSON Lines after all: maybe one pretty-printed dialogue
+    if bad_json:
+        # Not JSON Lines after all. The lines that were JSON on their own (a token id of a
+        # pretty-printed dialogue, say) are no records then: start the report again.
+        fresh = ValidationReport(path)
+        if count := concatenated_records(text):  # several pretty-printed records: say so once
+            fresh.problems.append(concatenated_error(path, count))
+            return fresh
+        try:  # maybe one pretty-printed dialogue
             whole = json.loads(text)
         except json.JSONDecodeError:
-            if hint := not_json_hint(text):  # a spreadsheet export: say so once, not per row
-                report.problems.append(f"{path}: no line is JSON{hint}")
-                return report
+            if report.records == 0 and (hint := not_json_hint(text)):  # a spreadsheet export: once
+                fresh.problems.append(f"{path}: no line is JSON{hint}")
+                return fresh
         else:
-            _check(report, whole, f"{path}: dialogue 0", f"{path.stem}_0")
-            return report
+            _check(fresh, whole, f"{path}: dialogue 0", f"{path.stem}_0")
+            return fresh
     # keep the problems in line order
     report.problems = sorted([*bad_json, *report.problems], key=lambda m: _line_of(m, path))
     return report

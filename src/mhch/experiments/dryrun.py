@@ -138,14 +138,28 @@ def dry_run(
     for note in estimate.notes:
         out.print(f"note: {escape(note)}", highlight=False)
     if time_budget is not None:
-        from mhch.experiments.runner import remaining_seconds, runs_within_budget
+        _budget_forecast(plan, estimate, jobs, time_budget, out)
+    return estimate
 
-        left = remaining_seconds(plan.todo, estimate)
-        fits = runs_within_budget([left[p.run_dir.name] for p in plan.todo], jobs, time_budget)
-        work = sum(s for s, fit in zip(left.values(), fits, strict=True) if fit)
+
+def _budget_forecast(plan: Plan, estimate: GridEstimate, jobs: int, budget: float, out: Console) -> None:
+    """How many runs a ``--time-budget`` call would start: the gate's rule played out on this
+    estimate (the one the call computes too, with the same --calibrate choice)."""
+    from mhch.experiments.runner import remaining_seconds, runs_within_budget
+
+    left = remaining_seconds(plan.todo, estimate)
+    fits = runs_within_budget([left[p.run_dir.name] for p in plan.todo], jobs, budget)
+    work = sum(s for s, fit in zip(left.values(), fits, strict=True) if fit)
+    too_long = sum(1 for s in left.values() if s > budget)
+    out.print(
+        f"within --time-budget {format_duration(budget)}: {sum(fits)} of the {len(plan.todo)} runs to do "
+        f"would start (about {format_duration(work)} of work), if each takes its estimate"
+        + (f"; {too_long} alone take(s) longer than the budget and never start under it" if too_long else ""),
+        highlight=False,
+    )
+    if estimate.unpriced:
         out.print(
-            f"within --time-budget {format_duration(time_budget)}: {sum(fits)} of the {len(plan.todo)} runs "
-            f"to do would start (about {format_duration(work)} of work), if each takes its estimate",
+            f"note: the estimate leaves out part of {', '.join(estimate.unpriced)}, so those runs may end "
+            "past the budget",
             highlight=False,
         )
-    return estimate

@@ -86,6 +86,18 @@ class RunEstimate:
     epochs: int
     steps_per_epoch: int
     seconds: float
+    # what a resumed run no longer pays: each finished epoch's share, and what comes before
+    # epoch 1 (word2vec vectors, which it keeps beside it, and a masked-LM phase)
+    epoch_seconds: float = 0.0
+    before_first_epoch: float = 0.0
+
+    def seconds_left(self, finished_epochs: int) -> float:
+        """Of a run that resumes after ``finished_epochs`` epochs: its epochs left, its test
+        pass and start-up (the whole run for 0)."""
+        if finished_epochs <= 0:
+            return self.seconds
+        done = self.before_first_epoch + min(finished_epochs, self.epochs) * self.epoch_seconds
+        return max(0.0, self.seconds - done)
 
 
 @dataclass
@@ -94,6 +106,8 @@ class GridEstimate:
     jobs: int
     source: str  # where the per-step figures come from, for the user
     notes: list[str] = field(default_factory=list)
+    # what the estimate leaves out, so it is too low (a model without a timing figure, say)
+    unpriced: list[str] = field(default_factory=list)
 
     @property
     def total_seconds(self) -> float:
@@ -365,15 +379,21 @@ def _sizes(config: RunConfig, data: PreparedData, token_passes: dict[tuple[objec
 
 def run_seconds(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[int, int, float]:
     """(epochs, steps per epoch, seconds) of one run."""
+    epochs, steps, seconds, _per_epoch, _before = _run_parts(config, cost, sizes)
+    return epochs, steps, seconds
+
+
+def _run_parts(config: RunConfig, cost: UnitCost, sizes: SplitSizes) -> tuple[int, int, float, float, float]:
+    """(epochs, steps per epoch, seconds, seconds per epoch, seconds before epoch 1) of one run."""
     config = config.resolved()
     epochs = int(config.epochs or 1)
     steps = math.ceil(sizes.train / int(config.batch_size or 1))
     if config.max_steps_per_epoch is not None:
         steps = min(steps, config.max_steps_per_epoch)
     per_epoch = steps * cost.step_seconds + sizes.validation * cost.eval_dialogue_seconds
-    seconds = epochs * per_epoch + sizes.test * cost.eval_dialogue_seconds + STARTUP_SECONDS
-    seconds += cost.pretraining_seconds + sizes.word2vec_token_passes / WORD2VEC_TOKENS_PER_SECOND
-    return epochs, steps, seconds
+    before = cost.pretraining_seconds + sizes.word2vec_token_passes / WORD2VEC_TOKENS_PER_SECOND
+    seconds = epochs * per_epoch + sizes.test * cost.eval_dialogue_seconds + STARTUP_SECONDS + before
+    return epochs, steps, seconds, per_epoch, before
 
 
 def _has_pretraining(model: str) -> bool:
@@ -403,6 +423,7 @@ def estimate_grid(
     sizes: dict[tuple[object, ...], SplitSizes] = {}
     token_passes: dict[tuple[object, ...], int] = {}
     notes: list[str] = []
+    unpriced: list[str] = []
     word2vec_noted: set[tuple[object, ...]] = set()
     out: list[RunEstimate] = []
     from_runs = 0
@@ -433,11 +454,13 @@ def estimate_grid(
                 cost = table_cost(config)
                 if cost is None:
                     notes.append(f"no timing figure for model {config.model!r}; counted as 0 s per step")
+                    unpriced.append(f"{config.model} (no timing figure)")
                     cost = UnitCost(0.0, 0.0)
                 elif _has_pretraining(config.model):
                     notes.append(
                         f"{config.model}: its masked-LM pretraining is not counted (calibrate to count it)"
                     )
+                    unpriced.append(f"{config.model} (masked-LM pretraining)")
                 costs[key] = cost
             if costs[key].pretraining_steps and hit is None:
                 notes.append(
@@ -454,8 +477,8 @@ def estimate_grid(
                 f"{config.model} on {config.data}: trains its own word2vec ({passes:,} token-passes on fold "
                 f"{config.fold}), about {format_duration(passes / WORD2VEC_TOKENS_PER_SECOND)} per run"
             )
-        epochs, steps, seconds = run_seconds(config, costs[key], sizes[size_key])
-        out.append(RunEstimate(run=run, epochs=epochs, steps_per_epoch=steps, seconds=seconds))
+        epochs, steps, seconds, per_epoch, before = _run_parts(config, costs[key], sizes[size_key])
+        out.append(RunEstimate(run, epochs, steps, seconds, per_epoch, before))
     source = (
         f"calibrated: {CALIBRATION_STEPS} timed training steps and 16 evaluated dialogues per model setting, "
         "on this machine with one torch thread, in CPU time"
@@ -468,4 +491,4 @@ def estimate_grid(
             f"measured by complete runs in the output directory for {from_runs} setting(s) (their "
             f"wall time, so the load they ran under); {source} for the others"
         )
-    return GridEstimate(runs=out, jobs=jobs, source=source, notes=notes)
+    return GridEstimate(runs=out, jobs=jobs, source=source, notes=notes, unpriced=sorted(set(unpriced)))

@@ -53,8 +53,10 @@ class ReproduceResult:
     plan: Plan
     results: list[RunResult] = field(default_factory=list)
     report: ReportResult | None = None
-    # runs to do that were never started: they would have ended past the time budget
+    # runs to do that were never started: they would have ended past the time budget, and of
+    # those the ones expected to take longer than the whole budget
     deferred: list[Path] = field(default_factory=list)
+    too_long: list[Path] = field(default_factory=list)
 
     @property
     def failed(self) -> list[RunResult]:
@@ -160,24 +162,25 @@ def execute_plan(
     executor: LocalExecutor | RayExecutor,
     *,
     console: Console | None = None,
-    time_budget: float | None = None,
+    gate: BudgetGate | None = None,
+    calibrate: bool = False,
 ) -> list[RunResult]:
-    """Train every run of the plan that is not complete; completed ones count as done. With
-    ``time_budget`` (seconds), a run starts only where the cost model expects it to end within
-    that long of the call's start (:func:`budget_gate`); the others are left for a later call."""
+    """Train every run of the plan that is not complete; completed ones count as done. With a
+    ``gate`` (``--time-budget``) a run starts only where it is expected to end within the budget;
+    the others are left for a later call. ``calibrate`` times a few steps per setting for those
+    expectations, as the dry run does by default (the progress display alone never pays for it)."""
     todo: Sequence[PlannedRun] = plan.todo
     jobs = [RunJob(config=p.run.config, run_dir=p.run_dir) for p in todo]
     for job in jobs:
         job.run_dir.parent.mkdir(parents=True, exist_ok=True)
-    expected = expected_seconds(plan, executor.jobs)
-    may_start = None
-    if time_budget is not None:
+    expected = expected_seconds(plan, executor.jobs, calibrated=calibrate and gate is not None)
+    if gate is not None:
         if expected is None:
             raise GridError(
                 f"{plan.source}: --time-budget needs a cost estimate of each run, and the dry run's cost "
                 "model could not make one here (`mhch reproduce --dry-run` says why); run without it"
             )
-        may_start = budget_gate(expected, time_budget)
+        gate.expected = expected
     progress = GridProgress(
         total=len(plan.runs),
         skipped=len(plan.complete),
@@ -186,25 +189,33 @@ def execute_plan(
         expected=expected,
     )
     with progress:
-        return executor.run(jobs, progress.on_update, may_start=may_start)
+        return executor.run(jobs, progress.on_update, may_start=gate)
 
 
-def budget_gate(
-    expected: dict[str, float], budget: float, clock: Callable[[], float] = time.monotonic
-) -> Callable[[RunJob], bool]:
-    """``may_start`` for the executors: a run starts where the time since the gate was made plus
-    what the cost model expects of the run (by run directory name) fits in ``budget`` seconds."""
-    start = clock()
+@dataclass
+class BudgetGate:
+    """``may_start`` for a time budget: a run starts where the time since ``start`` (the call's
+    start, on ``clock``) plus what the cost model expects of it (by run directory name) fits in
+    ``budget`` seconds. Runs refused because they alone are longer than the budget are kept in
+    ``too_long``: no later call with this budget starts them either."""
 
-    def may_start(job: RunJob) -> bool:
-        return clock() - start + expected.get(job.run_dir.name, 0.0) <= budget
+    budget: float
+    start: float
+    expected: dict[str, float] = field(default_factory=dict)
+    clock: Callable[[], float] = time.monotonic
+    too_long: list[str] = field(default_factory=list)
 
-    return may_start
+    def __call__(self, job: RunJob) -> bool:
+        need = self.expected.get(job.run_dir.name, 0.0)
+        if need > self.budget:
+            self.too_long.append(job.run_dir.name)
+            return False
+        return self.clock() - self.start + need <= self.budget
 
 
 def runs_within_budget(seconds: Sequence[float], jobs: int, budget: float) -> list[bool]:
     """Which runs, in order, a grid on ``jobs`` workers would start under ``budget`` if every run
-    took what it is expected to: :func:`budget_gate`'s rule, played out on the estimates (the
+    took what it is expected to: :class:`BudgetGate`'s rule, played out on the estimates (the
     dry run's forecast of a ``--time-budget`` call)."""
     free = [0.0] * max(1, jobs)  # when each worker is next free
     started = []
@@ -227,11 +238,12 @@ def _completed_epochs(run_dir: Path) -> int:
     return sum(1 for r in records if isinstance(r, dict) and "epoch" in r)
 
 
-def expected_seconds(plan: Plan, jobs: int) -> dict[str, float] | None:
-    """What the dry run's cost model (no calibration: the step-time table, or what complete runs
-    in the output directory measured, on this CPU first) expects of each run still to do, by run
-    directory name; a resumed run only its epochs left. None where it cannot say: the progress
-    display then falls back to the mean of finished runs, since an estimate must never stop a grid."""
+def expected_seconds(plan: Plan, jobs: int, *, calibrated: bool = False) -> dict[str, float] | None:
+    """What the dry run's cost model (the step-time table, or with ``calibrated`` a few timed
+    steps, where complete runs in the output directory measured nothing, on this CPU first)
+    expects of each run still to do, by run directory name; a resumed run only its epochs left.
+    None where it cannot say: the progress display then falls back to the mean of finished runs,
+    since an estimate must never stop a grid."""
     from mhch.experiments.estimate import estimate_grid, measured_costs
     from mhch.training.rundir import cpu_model
 
@@ -242,7 +254,7 @@ def expected_seconds(plan: Plan, jobs: int) -> dict[str, float] | None:
         runs_dir = todo[0].run_dir.parent
         measured = measured_costs(runs_dir, cpu=cpu_model())
         estimate = estimate_grid(
-            [p.run for p in todo], jobs, calibrated=False, measured=measured, prepared=plan.prepared
+            [p.run for p in todo], jobs, calibrated=calibrated, measured=measured, prepared=plan.prepared
         )
     except Exception:  # noqa: BLE001 - the display's estimate is best effort
         return None
@@ -251,14 +263,13 @@ def expected_seconds(plan: Plan, jobs: int) -> dict[str, float] | None:
 
 def remaining_seconds(todo: Sequence[PlannedRun], estimate: GridEstimate) -> dict[str, float]:
     """What ``estimate`` (of ``todo``'s runs, in order) expects of each, by run directory name: a
-    partial run only its epochs left."""
-    expected = {}
-    for planned, run in zip(todo, estimate.runs, strict=True):
-        left = 1.0
-        if planned.status == "partial" and run.epochs > 0:
-            left = max(0.0, 1.0 - _completed_epochs(planned.run_dir) / run.epochs)
-        expected[planned.run_dir.name] = run.seconds * left
-    return expected
+    partial run only its epochs left, its test pass and start-up (:meth:`RunEstimate.seconds_left`)."""
+    return {
+        planned.run_dir.name: run.seconds_left(
+            _completed_epochs(planned.run_dir) if planned.status == "partial" else 0
+        )
+        for planned, run in zip(todo, estimate.runs, strict=True)
+    }
 
 
 INVOCATIONS = "reproduce-log.jsonl"  # OUT/: one line per `mhch reproduce` that ran anything
@@ -304,16 +315,19 @@ def reproduce(
     *,
     console: Console | None = None,
     with_report: bool = True,
-    time_budget: float | None = None,
+    gate: BudgetGate | None = None,
+    calibrate: bool = False,
 ) -> ReproduceResult:
-    """Run a plan made by :func:`plan_grid` and rebuild the report of ``out_dir``; with
-    ``time_budget`` (seconds) only the runs expected to end within it (:func:`execute_plan`)."""
+    """Run a plan made by :func:`plan_grid` and rebuild the report of ``out_dir``; with a
+    ``gate`` only the runs expected to end within its budget (:func:`execute_plan`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = ReproduceResult(plan=plan)
-    result.results = execute_plan(plan, executor, console=console, time_budget=time_budget)
+    result.results = execute_plan(plan, executor, console=console, gate=gate, calibrate=calibrate)
     ran = {r.job.run_dir for r in result.results}
     result.deferred = [p.run_dir for p in plan.todo if p.run_dir not in ran]
+    too_long = set() if gate is None else set(gate.too_long)
+    result.too_long = [d for d in result.deferred if d.name in too_long]
     if with_report:
         result.report = build_report(out_dir)
     return result

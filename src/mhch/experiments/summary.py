@@ -331,10 +331,16 @@ def reference_for(
     agree = [c for c in candidates if differing and all(value(c, n) == value(key, n) for n in differing)]
     if len(agree) == 1:
         return agree[0], None
+    if not differing:
+        return None, (
+            f"note: {model} ({params}) on {data} / {vectors} was not tested: {reference} has "
+            f"{len(candidates)} settings there ({listed}) that differ only in model parameters, which no "
+            "other model shares; summarise their folders apart"
+        )
     return None, (
         f"note: {model} ({params}) on {data} / {vectors} was not tested: {reference} has {len(candidates)} "
         f"settings there ({listed}) and {'several' if agree else 'none'} of them agree with it in "
-        f"{', '.join(differing) or 'the fields outside the model parameters'}; summarise their folders apart"
+        f"{', '.join(differing)}; summarise their folders apart"
     )
 
 

@@ -323,9 +323,12 @@ def sweep_trend_table(per_data: dict[str, dict[float, Group]], metrics: Sequence
     rows = []
     for d, by_eta in per_data.items():
         for m in metrics:
-            trend = sweep_trend({eta: g.values(m) for eta, g in by_eta.items()})
+            values = {eta: g.values(m) for eta, g in by_eta.items()}
+            trend = sweep_trend(values)
             if trend is None:
-                rows.append([dataset_label(d), METRIC_LABELS[m], "-", str(len(by_eta)), "n/a", "", "n/a", ""])
+                runs = [v for v in values.values() if v]
+                counts = [str(sum(map(len, runs))), str(len(runs))]
+                rows.append([dataset_label(d), METRIC_LABELS[m], *counts, "n/a", "", "n/a", ""])
                 continue
             rows.append(
                 [

@@ -191,50 +191,57 @@ def not_json_hint(text: str) -> str:
     return ""
 
 
-def pretty_printed_records(text: str) -> int:
-    """How many JSON values the text holds one after another where its first line is not JSON on
-    its own (several dialogues pretty-printed, as `jq .` writes them); 0 for anything else, a
-    single value or a file that is valid JSON Lines included. Parses the text only where its
-    first line fails, so a well-formed file costs nothing more."""
-    first = next((line for line in text.split("\n", 64) if line.strip()), "")  # 64: enough to find it
-    if not first:
-        return 0
-    try:
-        json.loads(first)
-        return 0
-    except json.JSONDecodeError:
-        pass
-    decoder, at, count = json.JSONDecoder(), 0, 0
+def concatenated_records(text: str) -> int:
+    """How many JSON values the text holds one after another where it is not JSON Lines: several
+    dialogues pretty-printed (what `jq .` writes), or some sharing a line; 0 for anything else,
+    one value or a file that is valid JSON Lines included. Called only where reading as JSON
+    Lines already failed, so a well-formed file never pays for the scan."""
+    decoder, at, count, across_lines = json.JSONDecoder(), 0, 0, False
     while True:
         while at < len(text) and text[at].isspace():
             at += 1
         if at == len(text):
-            return count if count >= 2 else 0
+            return count if count >= 2 and across_lines else 0
         try:
-            _value, at = decoder.raw_decode(text, at)
+            _value, end = decoder.raw_decode(text, at)
         except json.JSONDecodeError:
             return 0
-        count += 1
+        next_newline = text.find("\n", end)
+        rest_of_line = text[end : len(text) if next_newline < 0 else next_newline]
+        across_lines |= "\n" in text[at:end] or bool(rest_of_line.strip())
+        at, count = end, count + 1
 
 
-def pretty_printed_error(path: Path, count: int) -> str:
+def concatenated_error(path: Path, count: int) -> str:
     return (
-        f"{path}: {count} dialogues, each written over several lines; JSON Lines needs one dialogue per "
-        f"line (`jq -c . {path.name}` rewrites it so), or give one JSON list of them"
+        f"{path}: {count} JSON records, not one per line; JSON Lines needs each dialogue on a line of its "
+        f"own (`jq -c . {path.name}` rewrites it so), or give one JSON list of them"
     )
+
+
+def list_then_more(text: str, err: json.JSONDecodeError) -> bool:
+    """Whether a file that starts with "[" but is no JSON list holds a one-line list followed by
+    more lines: then it is JSON Lines whose first record is a list (blamed on line 1), not a
+    broken list."""
+    if err.msg != "Extra data":
+        return False
+    start = len(text) - len(text.lstrip())
+    try:
+        _value, end = json.JSONDecoder().raw_decode(text, start)
+    except json.JSONDecodeError:
+        return False
+    return "\n" not in text[start:end]
 
 
 def _read(path: Path, seen: set[str]) -> list[Dialogue]:
     text = read_dialogue_text(path)
     stem = path.stem
-    if count := pretty_printed_records(text):
-        raise DatasetError(pretty_printed_error(path, count))
     stripped = text.lstrip()
     if stripped.startswith("["):
         try:
             records = json.loads(text)
         except json.JSONDecodeError as err:
-            if err.msg != "Extra data":  # else a list on the first line, more after it: JSON Lines
+            if not list_then_more(text, err):
                 raise DatasetError(f"{path}:{err.lineno}: invalid JSON ({err.msg})") from None
         else:
             if not isinstance(records, list):
@@ -251,6 +258,8 @@ def _read(path: Path, seen: set[str]) -> list[Dialogue]:
         try:
             record = json.loads(line)
         except json.JSONDecodeError as err:
+            if count := concatenated_records(text):  # pretty-printed records: say so once
+                raise DatasetError(concatenated_error(path, count)) from None
             if not dialogues:
                 # Not JSON Lines after all: maybe a single pretty-printed dialogue object.
                 try:
