@@ -73,6 +73,35 @@ def test_the_reference_setting_option_takes_two_values(tmp_path: Path) -> None:
     assert "makeup2 'word2vec'" in wrong.output  # the labels there are, to copy from
 
 
+def test_the_metrics_option_chooses_the_tested_rows(tmp_path: Path) -> None:
+    """--metrics: the t-test tables show those metrics in that order; a Mac.F1 row on a Table-1
+    corpus gets no paper number (the paper's is DAMI's form, not the one tested); typos and a
+    --metrics without tests are refused in one line."""
+    for seed in (0, 1):
+        for vectors, base in ((None, 0.4), ("word2vec", 0.5)):
+            for data in ("makeup2", "clothing"):
+                write_run(tmp_path, "rssn", data, seed, {"f1": base + seed / 100}, word_vectors=vectors)
+    args = ["summarise", str(tmp_path), "--reference-setting", "makeup2", "dataset"]
+    result = CliRunner().invoke(app, [*args, "--metrics", "gt_3,macro_f1", "--metrics", "f1"])
+    assert result.exit_code == 0, result.output
+
+    def tested(output: str) -> list[str]:  # the metric column of the t-test rows (10 cells)
+        rows = [line.split(" | ") for line in output.splitlines() if line.startswith("| makeup2 | word2vec")]
+        return [row[4] for row in rows if len(row) == 10]
+
+    assert tested(result.output) == ["gt_3", "macro_f1", "f1"]
+    assert tested(CliRunner().invoke(app, args).output) == ["f1", "gt_1", "ic", "auc"]
+    assert mhch.experiments.summary._paper_value("rssn", "makeup2", "macro_f1") == 80.2  # Table 3's form
+    assert (
+        mhch.experiments.summary._paper_value("dami", "clothing", "macro_f1") is None
+    )  # Table 1's is DAMI's
+    assert mhch.experiments.summary._paper_value("dami", "clothing", "f1") is not None
+    typo = CliRunner().invoke(app, [*args, "--metrics", "f1,gt4"])
+    assert typo.exit_code != 0 and "gt4 is not a metric" in typo.output and "macro_f1" in typo.output
+    alone = CliRunner().invoke(app, ["summarise", str(tmp_path), "--metrics", "f1"])
+    assert alone.exit_code != 0 and "give --reference or --reference-setting" in alone.output
+
+
 def test_runs_of_two_settings_never_pool(summarise: ModuleType, tmp_path: Path) -> None:
     """Rows were keyed by params, lr, data and vectors only: a batch-size rerun shared the row of
     the default and, at the same fold and seed, silently replaced it."""

@@ -191,6 +191,11 @@ def summarise(
         "--claims",
         help="With --reference: whether each CEM setting raises GT-T, lowers IC and keeps F1 (paired tests).",
     ),
+    metrics: list[str] | None = typer.Option(
+        None,
+        "--metrics",
+        help="The metrics of the t-test tables, e.g. f1,macro_f1,gt_1,gt_2,gt_3,ic (default f1,gt_1,ic,auc).",
+    ),
 ) -> None:
     """Mean ± sd of every setting's test metrics (AUC, degenerate runs and selected epochs included)
     as Markdown, and t-tests against a reference (no training)."""
@@ -205,6 +210,8 @@ def summarise(
         raise fail(
             "--paper prints the paper's layout, without tests: leave out --reference / --reference-setting"
         )
+    if metrics and not (reference or reference_setting):
+        raise fail("--metrics chooses the rows of the t-test tables; give --reference or --reference-setting")
     if with_claims and not reference:
         raise fail("--claims tests the CEM settings against a --reference model; give --reference")
     incomplete: list[Path] = []
@@ -218,6 +225,7 @@ def summarise(
             data=data,
             incomplete=incomplete,
             with_claims=with_claims,
+            metrics=_split(metrics),
         )
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None

@@ -235,7 +235,21 @@ TABLE_NOTE = (
 )
 
 
-TESTED = ("f1", "gt_1", "ic", "auc")
+TESTED = ("f1", "gt_1", "ic", "auc")  # what the t-test tables show unless asked for others
+
+
+def tested_metrics(names: list[str] | None) -> tuple[str, ...]:
+    """The metrics the t-test tables show: ``names`` in the given order (every one of
+    :data:`METRICS`, duplicates dropped), or :data:`TESTED`; an unknown name is refused by name."""
+    if not names:
+        return TESTED
+    unknown = [n for n in names if n not in METRICS]
+    if unknown:
+        raise SummaryError(
+            f"--metrics: {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not a metric "
+            f"(choose among {', '.join(METRICS)})"
+        )
+    return tuple(dict.fromkeys(names))
 
 
 def _paired(
@@ -254,7 +268,11 @@ def _paired(
 
 
 def _test_rows(
-    key: Key, runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict], gap: bool = False
+    key: Key,
+    runs: dict[tuple[int, int], dict],
+    ref: dict[tuple[int, int], dict],
+    gap: bool = False,
+    metrics: tuple[str, ...] = TESTED,
 ) -> list[str]:
     """One row per metric: mean difference, paired (by fold and seed) and Welch p of runs against ref;
     with ``gap``, also the paper's number for the model and the share of ref's gap to it the
@@ -262,7 +280,7 @@ def _test_rows(
     data, vectors, model, params = key
     shared = sorted(set(runs) & set(ref))
     lines = []
-    for metric in TESTED:
+    for metric in metrics:
         diff, paired, _ = _paired(runs, ref, metric)
         b = [ref[k][metric] for k in shared]
         with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
@@ -275,9 +293,7 @@ def _test_rows(
             f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
         )
         if gap:
-            paper = TABLE3.value(model, data.split("+")[0], metric) or TABLE1.value(
-                model, data.split("+")[0], metric
-            )
+            paper = _paper_value(model, data.split("+")[0], metric)
             if paper is None or not shared:
                 line += " – | – |"
             else:
@@ -289,6 +305,16 @@ def _test_rows(
                 )
         lines.append(line)
     return lines
+
+
+def _paper_value(model: str, data: str, metric: str) -> float | None:
+    """The paper's number for a t-test row, where its table has one in the same form as ours (Table
+    1's Mac.F1 is DAMI's F1 of macro P and R, not the mean of the classes' F1 that rows test)."""
+    for table in (TABLE3, TABLE1):
+        value = table.value(model, data, metric)
+        if value is not None:
+            return None if metric == "macro_f1" and table.macro_f1_key != "macro_f1" else value
+    return None
 
 
 def _test_header(against: str, gap: bool = False) -> list[str]:
@@ -349,9 +375,11 @@ def tests(
     reference: str,
     fields: dict[Key, dict] | None = None,
     configs: dict[Key, dict] | None = None,
+    metrics: tuple[str, ...] = TESTED,
 ) -> list[str]:
     """Every setting against the reference model on the same data and vectors (its setting there
-    by :func:`reference_for`). A row that has no such setting gets a note line after the table."""
+    by :func:`reference_for`), one row per metric of ``metrics``. A row that has no such setting
+    gets a note line after the table."""
     lines = _test_header(reference)
     notes: dict[str, None] = {}
     for key, runs in sorted(groups.items()):
@@ -361,7 +389,7 @@ def tests(
         if note:
             notes[note] = None
         elif ref_key is not None and len(runs) >= 2 and len(ref := groups[ref_key]) >= 2:
-            lines += _test_rows(key, runs, ref)
+            lines += _test_rows(key, runs, ref, metrics=metrics)
     return lines + (["", *notes] if notes else [])
 
 
@@ -450,6 +478,7 @@ def setting_tests(
     data: str,
     vectors: str,
     fields: dict[Key, dict] | None = None,
+    metrics: tuple[str, ...] = TESTED,
 ) -> list[str]:
     """Every setting against the same model and parameters on the reference data and vectors
     (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data), with
@@ -465,7 +494,7 @@ def setting_tests(
         ref_key = _reference_of(key, candidates, fields)
         ref = None if ref_key is None else groups[ref_key]
         if ref is not None and len(runs) >= 2 and len(ref) >= 2:
-            lines += _test_rows(key, runs, ref, gap=True)
+            lines += _test_rows(key, runs, ref, gap=True, metrics=metrics)
     return lines
 
 
@@ -551,10 +580,13 @@ def summary_lines(
     data: str | None = None,
     incomplete: list[Path] | None = None,
     with_claims: bool = False,
+    metrics: list[str] | None = None,
 ) -> list[str]:
-    """What `mhch summarise` prints: the setting table and the tests asked for, or (``paper``) the
-    paper's Table 1 or 3 layout for ``data`` (by default the one of its datasets the runs are on).
-    A reference, a reference setting or a dataset the runs do not have is refused by name."""
+    """What `mhch summarise` prints: the setting table and the tests asked for (of ``metrics``, by
+    default :data:`TESTED`), or (``paper``) the paper's Table 1 or 3 layout for ``data`` (by default
+    the one of its datasets the runs are on). A reference, a reference setting, a metric or a
+    dataset the runs do not have is refused by name."""
+    tested = tested_metrics(metrics)
     table_of = {1: TABLE1, 3: TABLE3}
     needs = () if paper is None else (table_of[paper].macro_f1_key,)
     fields: dict[Key, dict] = {}
@@ -581,7 +613,7 @@ def summary_lines(
         models = sorted({m for _d, _v, m, _p in groups})
         if reference not in models:
             raise SummaryError(f"--reference {reference}: no run of it here (models: {', '.join(models)})")
-        lines += ["", *tests(groups, reference, fields, configs)]
+        lines += ["", *tests(groups, reference, fields, configs, metrics=tested)]
         if with_claims:
             lines += ["", *claims(groups, reference, fields, configs)]
     if reference_setting:
@@ -592,5 +624,5 @@ def summary_lines(
                 f"--reference-setting: no run at {reference_setting[0]} / {reference_setting[1]!r} (data and "
                 f"vectors here: {listed})"
             )
-        lines += ["", *setting_tests(groups, *reference_setting, fields=fields)]
+        lines += ["", *setting_tests(groups, *reference_setting, fields=fields, metrics=tested)]
     return lines
