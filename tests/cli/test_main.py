@@ -145,7 +145,7 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str]]]:
             (["--model", "logreg", "--data", good, "--extra-train-labels", "gold", "--out", str(root / "t6")],
              "extra_train_labels: Input should be 'silver'"),
             (["--model", "logreg", "--data", good, "--extra-train", "ssa-makeup-train",
-              "--out", str(root / "t7")], "model 'logreg' has no user network"),
+              "--out", str(root / "t7")], "in the word ids of 'makeup2', not of 'good'"),  # dataset first
         ],
         "evaluate": [
             ([str(f["wrong_vocab"])], "data_info.vocab_size 5"),

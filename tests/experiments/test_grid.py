@@ -240,6 +240,7 @@ def _one_run_grid(data: str, model: str, overrides: str) -> str:
         ("makeup2", "rssn", 'word_vectors = "word2vec"\nword2vec_extra_text = "makeup2"',
          r"word2vec_extra_text 'makeup2' is not a dataset that extends another"),
         ("makeup2", "dami", 'extra_train = "ssa-makeup-train"', r"model 'dami' has no user network"),
+        ("makeup2", "dami", 'extra_train = "ssa-makeup-train"', r"or give them silver handoff labels"),
     ],
 )  # fmt: skip
 def test_extra_data_that_cannot_apply_fails_when_the_grid_is_planned(
@@ -249,6 +250,14 @@ def test_extra_data_that_cannot_apply_fails_when_the_grid_is_planned(
     run that names it."""
     with pytest.raises(GridError, match=rf"x.toml: run {model} on {data}: .*{message}"):
         expand(parse_grid(_one_run_grid(data, model, overrides), "x.toml"), is_available=everything)
+
+
+def test_silver_extra_dialogues_plan_for_a_model_without_a_user_network() -> None:
+    overrides = 'extra_train = "ssa-makeup-train"\nextra_train_labels = "silver"'
+    runs = expand(
+        parse_grid(_one_run_grid("makeup2", "dami", overrides), "x.toml"), is_available=everything
+    ).runs
+    assert [(r.config.model, r.config.extra_train_labels) for r in runs] == [("dami", "silver")]
 
 
 @pytest.mark.parametrize(

@@ -121,6 +121,19 @@ def test_models_without_a_user_network_are_refused(corpus: Path, model: str) -> 
         prepare_data(_config(corpus, model=model, model_params={}))
 
 
+@pytest.mark.parametrize("model", ["dami", "logreg"])
+def test_silver_labels_train_models_without_a_user_network(corpus: Path, model: str) -> None:
+    """With silver handoff labels the extra dialogues have labels, so every model trains on them."""
+    data = prepare_data(_config(corpus, model=model, model_params={}, extra_train_labels="silver"))
+    assert data.extra is not None and data.extra.in_epochs
+    assert any(u.label is Handoff.TRANSFERABLE for d in data.extra.dialogues for u in d.utterances)
+
+
+def test_a_dataset_it_does_not_extend_is_named_before_the_model(corpus: Path, tiny_jsonl: Path) -> None:
+    with pytest.raises(ValueError, match="in the word ids of 'makeup2', not of 'tiny'"):
+        prepare_data(_config(corpus, data=str(tiny_jsonl), model="dami", model_params={}))
+
+
 def test_extra_data_must_extend_the_run_dataset(corpus: Path, tiny_jsonl: Path) -> None:
     with pytest.raises(ValueError, match="in the word ids of 'makeup2', not of 'tiny'"):
         prepare_data(_config(corpus, data=str(tiny_jsonl)))
@@ -287,3 +300,34 @@ def test_a_grid_refuses_a_run_whose_extra_data_changed_since(corpus: Path, tmp_p
     assert f"{run_dir.name}: its complete run trained on other extra training data than ssa-makeup-train" in (
         result.output
     )
+
+
+def test_the_train_command_says_what_the_extra_dialogues_add(corpus: Path, tmp_path: Path) -> None:
+    """`mhch train --extra-train` names the dialogues it added and their labels, and warns where a
+    default sentiment weight of 0 leaves them only the satisfaction head to train."""
+    from typer.testing import CliRunner
+
+    from mhch.cli.main import app
+
+    params = [arg for k, v in TINY_RSSN.items() for arg in ("--param", f"{k}={v}")]
+    base = ["train", "--model", "rssn", "--data", "makeup2", "--data-dir", str(corpus), "--epochs", "1",
+            "--batch-size", "8", "--no-progress", "--extra-train", "ssa-makeup-train", *params]  # fmt: skip
+    plain = CliRunner().invoke(app, [*base, "--out", str(tmp_path / "a")])
+    assert plain.exit_code == 0, plain.output
+    n = len(load_dataset("ssa-makeup-train", data_dir=str(corpus)).all_dialogues())
+    assert f"extra training dialogues: {n} of ssa-makeup-train, handoff labels none" in plain.output
+    assert "sentiment_loss_weight is 0" in plain.output
+    weighted = CliRunner().invoke(
+        app,
+        [
+            *base,
+            "--param",
+            "sentiment_loss_weight=0.3",
+            "--extra-train-labels",
+            "silver",
+            "--out",
+            str(tmp_path / "b"),
+        ],
+    )
+    assert weighted.exit_code == 0, weighted.output
+    assert "handoff labels silver" in weighted.output and "sentiment_loss_weight is 0" not in weighted.output

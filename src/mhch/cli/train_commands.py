@@ -144,6 +144,29 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
+def extra_train_lines(meta: dict[str, Any]) -> list[str]:
+    """What a run's meta.json says of its extra training dialogues, for the terminal: how many,
+    with which handoff labels, and a note where they can teach the model little."""
+    extra = meta.get("extra_train")
+    if not extra:
+        return []
+    silver = extra.get("handoff_labels") == "silver"
+    labels = "silver (the sentiment rule, docs/data.md §11.3)" if silver else "none (handoff loss masked)"
+    lines = [f"extra training dialogues: {extra['dialogues']} of {extra['data']}, handoff labels {labels}"]
+    corpus = ((meta.get("pretraining") or {}).get("corpus") or {}).get("extra_train") or {}
+    if corpus.get("in_fine_tuning_epochs") is False:
+        lines.append("note: they join the masked-LM pretraining only, not the fine-tuning epochs")
+    config = meta.get("model_config") or {}
+    weight = config.get("sentiment_loss_weight", (config.get("backbone") or {}).get("sentiment_loss_weight"))
+    if not silver and weight == 0:
+        lines.append(
+            "note: sentiment_loss_weight is 0, so they train the satisfaction head only "
+            "(--param sentiment_loss_weight=0.3 adds their sentiment labels, as docs/results.md's "
+            "issue-15 runs do)"
+        )
+    return lines
+
+
 def _text_epilog() -> str:
     """The --text keys for `mhch train --help`, one paragraph each (rich help joins single lines)."""
     from mhch.text.prepare import text_options_help
@@ -202,7 +225,7 @@ def train(
         None,
         "--extra-train",
         help="Add this dataset's dialogues to the training part only (ssa-makeup-train for makeup2; "
-        "models with a user network).",
+        "models with a user network or masked-LM pretraining, or any model with silver labels).",
     ),
     extra_train_labels: str | None = typer.Option(
         None,
@@ -284,6 +307,11 @@ def train(
     from mhch.training.rundir import META, read_json
 
     meta = read_json(Path(run_dir) / META, "run metadata")
+    for line in extra_train_lines(meta):
+        if line.startswith("note:"):
+            warn(line)
+        else:
+            _out.print(line, highlight=False)
     for message in split_label_warnings(meta.get("split_labels") or {}):
         warn(message)
 

@@ -59,15 +59,17 @@ def _learns_without_labels(model: str) -> bool:
     return spec.user_network or spec.masked_lm
 
 
-def check_extra_train_model(model: str) -> None:
-    """Extra unlabelled dialogues train a user network or a masked-LM pretraining only: refuse a
-    model with neither."""
-    if not _learns_without_labels(model):
+def check_extra_train_model(model: str, labels: str | None = None) -> None:
+    """Extra dialogues without handoff labels train a user network or a masked-LM pretraining
+    only: refuse a model with neither, unless ``labels`` gives them handoff labels (silver), which
+    every model trains on."""
+    if labels is None and not _learns_without_labels(model):
         usable = ", ".join(n for n in model_names() if _learns_without_labels(n))
         raise ValueError(
             f"extra_train: model {model!r} has no user network (sentiment/satisfaction heads) and no "
             "masked-LM pretraining, so dialogues without handoff labels would train nothing in it; "
-            f"models that use them: {usable}"
+            f"models that use them: {usable} (or give them silver handoff labels: "
+            "extra_train_labels='silver', which every model trains on)"
         )
 
 
@@ -91,7 +93,7 @@ def check_extra_data(config: RunConfig, dataset: str) -> None:
     dialogues go to a model that learns from them."""
     if config.extra_train is not None:
         check_extension_name("extra_train", config.extra_train, dataset)
-        check_extra_train_model(config.model)
+        check_extra_train_model(config.model, config.extra_train_labels)
     if config.word2vec_extra_text is not None:
         check_extension_name("word2vec_extra_text", config.word2vec_extra_text, dataset)
 
@@ -118,7 +120,8 @@ def load_extra_train(config: RunConfig, dataset: str, split: Split) -> ExtraTrai
     name = config.extra_train
     if name is None:
         return None
-    check_extra_train_model(config.model)
+    check_extension_name("extra_train", name, dataset)  # the dataset's mistake before the model's
+    check_extra_train_model(config.model, config.extra_train_labels)
     extra = load_extension("extra_train", name, dataset, split, config.data_dir)
     dialogues = extra.all_dialogues()
     labelled = (
