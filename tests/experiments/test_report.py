@@ -158,6 +158,30 @@ def test_settings_table_names_the_vectors_and_extra_data(tmp_path: Path) -> None
     assert _cells(_row(settings, "RSSN", "Makeup2"))[11] == 'word_vectors="word2vec"'
 
 
+def test_table_3_says_which_rows_trained_on_extra_dialogues(tmp_path: Path) -> None:
+    """A row with SSA dialogues (silver labels above all) sits beside the paper's: its Source cell
+    says what it added, so it never passes for a run on the paper's data alone."""
+    import json
+
+    out = tmp_path / "out"
+    for seed, (extra, labels) in enumerate(
+        [(None, None), ("ssa-makeup-train", None), ("ssa-makeup-train", "silver")]
+    ):
+        run = write_run(out, "rssn", "makeup2", seed, {"f1": 0.2}, params={"s": seed})
+        config = json.loads((run / "config.json").read_text())
+        config |= {"extra_train": extra, "extra_train_labels": labels}
+        (run / "config.json").write_text(json.dumps(config))
+    report = build_report(out).path.read_text(encoding="utf-8")
+    table3 = report.split("## Table 3", 1)[1].split("## ", 1)[0]
+    sources = sorted(_cells(line)[1] for line in table3.splitlines() if line.startswith("| RSSN"))
+    assert sources == [
+        "ours",
+        "ours, + ssa-makeup-train dialogues (no handoff labels)",
+        "ours, + ssa-makeup-train dialogues (silver handoff labels)",
+        "paper",
+    ]
+
+
 def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:
     make_run = write_run
     out = tmp_path / "out"

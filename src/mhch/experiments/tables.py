@@ -147,9 +147,33 @@ def _our_rows(
         per_data = {g.data: g for g in model_groups if g.setting == setting}
         any_group = next(iter(per_data.values()))
         rows.append(
-            ([label(any_group, mine), "ours", any_group.preset, protocols(per_data.values())], per_data)
+            (
+                [
+                    label(any_group, mine),
+                    source_cell(any_group),
+                    any_group.preset,
+                    protocols(per_data.values()),
+                ],
+                per_data,
+            )
         )
     return rows
+
+
+def source_cell(group: Group) -> str:
+    """The Source cell of our row: "ours", and any data beyond the dataset's own that the setting
+    trained on, so a row with extra dialogues (silver labels above all) never passes for one on the
+    paper's data alone."""
+    training = group.runs[0].training if group.runs else {}
+    parts = ["ours"]
+    if extra := training.get("extra_train"):
+        labels = training.get("extra_train_labels")
+        parts.append(
+            f"+ {extra} dialogues" + (f" ({labels} handoff labels)" if labels else " (no handoff labels)")
+        )
+    if text := training.get("word2vec_extra_text"):
+        parts.append(f"+ {text} text in word2vec")
+    return ", ".join(parts)
 
 
 def accuracy_table(table: PaperTable, groups: Sequence[Group]) -> list[str]:
