@@ -102,6 +102,36 @@ def test_the_metrics_option_chooses_the_tested_rows(tmp_path: Path) -> None:
     assert alone.exit_code != 0 and "give --reference or --reference-setting" in alone.output
 
 
+def test_too_few_runs_and_an_unlike_only_reference_are_said(summarise: ModuleType, tmp_path: Path) -> None:
+    """A row with one run gets a note instead of silently no test rows; a batch-5 row whose only
+    reference setting is at batch 16 is tested, with a note naming the difference; a default
+    batch in a lengthened label shows its resolved value, not null."""
+    write_run(tmp_path, "rssn", "makeup2", 0, {"f1": 0.4}, word_vectors="word2vec")
+    for seed in (0, 1):
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.3 + seed / 100})
+        write_run(tmp_path, "dami", "makeup2", seed, {"f1": 0.2 + seed / 100}, batch_size=5)
+        write_run(tmp_path, "dami", "makeup2", seed, {"f1": 0.25 + seed / 100}, params={"x": 1})
+    lines = summarise.summary_lines([str(tmp_path)], reference_setting=("makeup2", "dataset"))
+    assert any(
+        "on makeup2 / word2vec was not tested" in line and "1 run(s) against 2" in line for line in lines
+    )
+    lines = summarise.summary_lines([str(tmp_path)], reference="rssn")
+    notes = [line for line in lines if line.startswith("note:")]
+    assert any("dami" in n and "differs in batch_size 5 vs 16" in n for n in notes), notes
+    assert not any("x=1" in n for n in notes)  # same batch: nothing to say
+    assert any(" | dami | " in line and " | f1 | " in line and "batch_size" not in line for line in lines)
+
+
+def test_a_default_field_in_a_lengthened_label_shows_its_value(summarise: ModuleType, tmp_path: Path) -> None:
+    for seed, batch in ((0, 16), (0, 5)):
+        run = write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.3}, batch_size=batch)
+        if batch == 16:  # as `mhch train` writes it: the default batch resolved in config.json
+            config = json.loads((run / "config.json").read_text())
+            (run / "config.json").write_text(json.dumps(config | {"batch_size": 128}))
+    labels = sorted(k[3] for k in summarise.load([str(tmp_path)]))
+    assert labels == [f"{FAKE}, batch_size=128", f"{FAKE}, batch_size=5"]  # RSSN's default is 128, not null
+
+
 def test_runs_of_two_settings_never_pool(summarise: ModuleType, tmp_path: Path) -> None:
     """Rows were keyed by params, lr, data and vectors only: a batch-size rerun shared the row of
     the default and, at the same fold and seed, silently replaced it."""

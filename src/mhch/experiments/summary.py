@@ -188,7 +188,7 @@ def load(
     groups: dict[Key, dict[tuple[int, int], dict]] = {}
     for key, settings in raw.items():
         for full, (setting, runs) in settings.items():
-            distinct = _distinct_key(key, setting, [f for f, _ in settings.values()])
+            distinct = _distinct_key(key, setting, [f for f, _ in settings.values()], config_of[full])
             groups[distinct] = {at: metrics for at, (_run, metrics) in runs.items()}
             if fields is not None:
                 fields[distinct] = setting
@@ -197,14 +197,16 @@ def load(
     return groups
 
 
-def _distinct_key(key: Key, fields: dict, siblings: list[dict]) -> Key:
+def _distinct_key(key: Key, fields: dict, siblings: list[dict], config: dict | None = None) -> Key:
     """``key``, its params label extended by the fields in which its setting differs from the other
-    settings that share its labels (none when it is alone)."""
+    settings that share its labels (none when it is alone); a field at its default shows the value
+    the run's ``config`` resolved it to (a default batch is 128, not null)."""
     if len(siblings) == 1:
         return key
     names = {k for f in siblings for k in f} - _LABELLED_FIELDS
     differing = sorted(k for k in names if len({json.dumps(f.get(k), default=str) for f in siblings}) > 1)
-    extra = ", ".join(f"{k}={json.dumps(fields.get(k), default=str)}" for k in differing)
+    resolved = config or {}
+    extra = ", ".join(f"{k}={json.dumps(fields.get(k, resolved.get(k)), default=str)}" for k in differing)
     if not extra:  # they differ only in how a labelled field is spelt: the setting's hash tells them apart
         extra = f"setting={digest(fields)}"
     data, vectors, model, params = key
@@ -252,6 +254,11 @@ def tested_metrics(names: list[str] | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+def _p(value: float) -> str:
+    """A p-value to 3 places, "n/a" where the test is undefined (fewer than 2 runs, zero variance)."""
+    return "n/a" if value != value else f"{value:.3f}"
+
+
 def _paired(
     runs: dict[tuple[int, int], dict], ref: dict[tuple[int, int], dict], metric: str
 ) -> tuple[float, float, int]:
@@ -290,7 +297,7 @@ def _test_rows(
             ).pvalue
         line = (
             f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
-            f"{paired:.3f} ({len(shared)}) | {welch:.3f} |"
+            f"{_p(paired)} ({len(shared)}) | {_p(welch)} |"
         )
         if gap:
             paper = _paper_value(model, data.split("+")[0], metric)
@@ -337,11 +344,14 @@ def reference_for(
     the only one there, or, where it has several (a batch-5 control beside the batch-32 grid), the
     one whose config agrees with ``key``'s in every field those settings differ in (model
     parameters apart, which belong to each model). Where none or several agree (or ``fields`` and
-    ``configs`` from :func:`load` are not given), no setting is picked: (None, a note saying why)."""
+    ``configs`` from :func:`load` are not given), no setting is picked: (None, a note saying why).
+    The only one is picked even where its training fields differ, with a note that says how."""
     data, vectors, model, params = key
     candidates = sorted(k for k in groups if k[:3] == (data, vectors, reference))
-    if len(candidates) <= 1:
-        return (candidates[0] if candidates else None), None
+    if not candidates:
+        return None, None
+    if len(candidates) == 1:
+        return candidates[0], _unlike_note(key, candidates[0], fields, configs)
     listed = "; ".join(c[3] for c in candidates)
     if fields is None or configs is None:
         return None, (
@@ -370,6 +380,35 @@ def reference_for(
     )
 
 
+# Training fields that a row and its reference should share to be like for like (data and vectors
+# are in the key; model parameters belong to each model).
+_LIKE_FOR_LIKE_FIELDS = ("epochs", "batch_size", "lr", "weight_decay", "max_steps_per_epoch", "threshold")
+
+
+def _unlike_note(
+    key: Key, ref_key: Key, fields: dict[Key, dict] | None, configs: dict[Key, dict] | None
+) -> str | None:
+    """A note where ``key`` is tested against the only reference setting there although its setting
+    sets a training field that the reference's config does not share (a batch-5 row whose batch-5
+    reference has not run yet). Each model's own documented values are no such field."""
+    if fields is None or configs is None or key not in configs or ref_key not in configs:
+        return None
+    a, b = configs[key], configs[ref_key]
+    explicit = fields.get(key, {})
+    differ = [
+        f"{f} {a.get(f)} vs {b.get(f)}"
+        for f in _LIKE_FOR_LIKE_FIELDS
+        if f in explicit and a.get(f) != b.get(f)
+    ]
+    if not differ:
+        return None
+    data, vectors, model, params = key
+    return (
+        f"note: {model} ({params}) on {data} / {vectors} is tested against the only {ref_key[2]} setting "
+        f"there, which differs in {', '.join(differ)}"
+    )
+
+
 def tests(
     groups: dict[Key, dict[tuple[int, int], dict]],
     reference: str,
@@ -388,9 +427,21 @@ def tests(
         ref_key, note = reference_for(key, reference, groups, fields, configs)
         if note:
             notes[note] = None
-        elif ref_key is not None and len(runs) >= 2 and len(ref := groups[ref_key]) >= 2:
-            lines += _test_rows(key, runs, ref, metrics=metrics)
+        if ref_key is not None:
+            ref = groups[ref_key]
+            if len(runs) >= 2 and len(ref) >= 2:
+                lines += _test_rows(key, runs, ref, metrics=metrics)
+            else:
+                notes[_too_few(key, runs, ref, reference)] = None
     return lines + (["", *notes] if notes else [])
+
+
+def _too_few(key: Key, runs: dict, ref: dict, against: str) -> str:
+    data, vectors, model, params = key
+    return (
+        f"note: {model} ({params}) on {data} / {vectors} was not tested against {against}: "
+        f"{len(runs)} run(s) against {len(ref)}, and a t-test needs 2 a side"
+    )
 
 
 CLAIMS_ALPHA = 0.05
@@ -436,15 +487,12 @@ def claims(
         falls = ic_diff < 0 and ic_p < CLAIMS_ALPHA
         kept = not (f1_diff < 0 and f1_p < CLAIMS_ALPHA)
         gt_cell = (
-            " / ".join(f"{d:+.1f}" for d, _, _ in gt)
-            + " (p "
-            + " / ".join(f"{p:.3f}" for _, p, _ in gt)
-            + ")"
+            " / ".join(f"{d:+.1f}" for d, _, _ in gt) + " (p " + " / ".join(_p(p) for _, p, _ in gt) + ")"
         )
         lines.append(
             f"| {data} | {vectors} | {model} | {params} | {pairs} | {'yes' if rises else 'no'}: {gt_cell} | "
-            f"{'yes' if falls else 'no'}: {ic_diff:+.1f} (p {ic_p:.3f}) | "
-            f"{'yes' if kept else 'no'}: {f1_diff:+.1f} (p {f1_p:.3f}) | "
+            f"{'yes' if falls else 'no'}: {ic_diff:+.1f} (p {_p(ic_p)}) | "
+            f"{'yes' if kept else 'no'}: {f1_diff:+.1f} (p {_p(f1_p)}) | "
             f"{'yes' if rises and falls and kept else 'no'} |"
         )
     if len(lines) == 4:
@@ -485,7 +533,9 @@ def setting_tests(
     the share of the gap to the paper's number each step closes, where the paper has one. With
     ``fields`` (from :func:`load`) the reference is the setting that differs only in data and
     vectors, even where a sibling setting (another batch size) lengthened a row's params label."""
-    lines = _test_header(f"the same model on {data} / {vectors}", gap=True)
+    against = f"the same model on {data} / {vectors}"
+    lines = _test_header(against, gap=True)
+    notes: dict[str, None] = {}
     for key, runs in sorted(groups.items()):
         d, v, model, _params = key
         if (d, v) == (data, vectors):
@@ -493,9 +543,13 @@ def setting_tests(
         candidates = [k for k in groups if k[:3] == (data, vectors, model)]
         ref_key = _reference_of(key, candidates, fields)
         ref = None if ref_key is None else groups[ref_key]
-        if ref is not None and len(runs) >= 2 and len(ref) >= 2:
+        if ref is None:
+            continue
+        if len(runs) >= 2 and len(ref) >= 2:
             lines += _test_rows(key, runs, ref, gap=True, metrics=metrics)
-    return lines
+        else:
+            notes[_too_few(key, runs, ref, against)] = None
+    return lines + (["", *notes] if notes else [])
 
 
 def paper_datasets(number: int) -> tuple[str, ...]:
