@@ -151,3 +151,19 @@ def test_silver_json(data_dir: Path) -> None:
     report = json.loads(result.output)
     assert list(report)[:3] == ["eval", "test", "pooled"] and len(report) == 8
     assert report["pooled"]["customer"]["precision"] == 1.0
+
+
+def test_silver_counts_what_the_rule_labels_in_ssa_makeup_train(tmp_path: Path) -> None:
+    from ssa_corpus import write_corpus
+
+    root = write_corpus(tmp_path / "data")
+    result = runner.invoke(app, ["data", "silver", "ssa-makeup-train", "--data-dir", str(root), "--json"])
+    assert result.exit_code == 0, result.output
+    counts = json.loads(result.output)
+    assert (
+        set(counts["train"]) == {"all", "customer", "agent"} and counts["train"]["agent"]["transferable"] == 0
+    )
+    table = runner.invoke(
+        app, ["data", "silver", "ssa-makeup-train", "--data-dir", str(root)], env={"COLUMNS": "200"}
+    )
+    assert table.exit_code == 0 and "no gold to compare" in table.output

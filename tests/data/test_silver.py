@@ -6,7 +6,7 @@ import pytest
 
 from mhch.data.registry import LoadedDataset
 from mhch.data.schema import Dialogue, Handoff, Role, Sentiment, Utterance
-from mhch.data.silver import silver_agreement, silver_report, with_silver_labels
+from mhch.data.silver import silver_agreement, silver_counts, silver_report, with_silver_labels
 
 C, A = Role.CUSTOMER, Role.AGENT
 NEG, NEU, POS = Sentiment.NEGATIVE, Sentiment.NEUTRAL, Sentiment.POSITIVE
@@ -46,6 +46,22 @@ def test_report_covers_parts_pooled_and_folds() -> None:
     unlabelled = LoadedDataset("bare", "x", {"all": dialogues}, None, 3, "f", [], False)
     with pytest.raises(ValueError, match="no gold handoff labels"):
         silver_report(unlabelled)
+
+
+def test_a_dataset_without_sentiment_is_refused_and_one_without_handoff_is_counted() -> None:
+    """clothing has handoff labels but no sentiment: an error, not a table of zeros. A dataset with
+    sentiment but no handoff labels (ssa-makeup-train) gets what the rule labels there."""
+    bare = [dialogue([(C, None, T), (A, None, N)], f"d{i}") for i in range(4)]
+    no_sentiment = LoadedDataset("clothes", "x", {"eval": bare[:2], "test": bare[2:]}, None, 3, "f", [], True)
+    with pytest.raises(ValueError, match="'clothes' has no gold sentiment"):
+        silver_report(no_sentiment)
+    unlabelled = [
+        dialogue([(C, NEG, None), (C, POS, None), (A, NEG, None), (C, None, None)], f"u{i}") for i in range(3)
+    ]
+    counts = silver_counts(LoadedDataset("ssa", "x", {"train": unlabelled}, None, 3, "f", [], False))
+    assert list(counts) == ["train"]  # one part: no pooled row
+    assert counts["train"]["all"] == {"utterances": 9, "transferable": 3, "share": round(3 / 9, 6)}
+    assert counts["train"]["customer"]["share"] == 0.5 and counts["train"]["agent"]["transferable"] == 0
 
 
 def test_makeup2_rule_numbers(makeup2) -> None:

@@ -26,7 +26,7 @@ from mhch.data.download import (
 from mhch.data.format_schema import SCHEMA_FORMATS, dialogue_schema, validate_file
 from mhch.data.readers.jsonl import write_jsonl
 from mhch.data.registry import DATASETS, load_dataset, present_files, resolve_data_dir
-from mhch.data.silver import silver_report
+from mhch.data.silver import silver_counts, silver_report
 from mhch.data.stats import dataset_stats, details_table, stats_table
 
 data_commands = typer.Typer()  # merged into `mhch data` by mhch.cli.main
@@ -130,14 +130,36 @@ def stats(
 
 @data_commands.command("silver")
 def silver(
-    name: Annotated[str, typer.Argument(help="A dataset with gold handoff labels and sentiment (makeup2).")],
+    name: Annotated[
+        str,
+        typer.Argument(help="A dataset with gold sentiment: makeup2, or ssa-makeup-train (no gold handoff)."),
+    ],
     data_dir: DataDirOption = None,
     n_folds: Annotated[int, typer.Option("--n-folds", help="Public-subset folds to report.")] = 5,
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
 ) -> None:
     """How close the silver rule (customer utterance transferable iff its gold sentiment is
-    negative) comes to the gold handoff labels: per part, pooled, and per fold's test part."""
-    report = _run(lambda: silver_report(load_dataset(name, data_dir), n_folds=n_folds))
+    negative) comes to the gold handoff labels: per part, pooled, and per fold's test part. On a
+    dataset without handoff labels (ssa-makeup-train): what the rule labels there."""
+    dataset = _run(lambda: load_dataset(name, data_dir))
+    if not dataset.has_handoff_labels:
+        counts = _run(lambda: silver_counts(dataset))
+        if as_json:
+            typer.echo(json.dumps(counts, indent=2))
+            return
+        table = Table(
+            title=f"{name}: silver labels (customer & negative -> transferable); no gold to compare"
+        )
+        for column in ("rows", "role", "utterances", "transferable", "share %"):
+            table.add_column(column, justify="left" if column in ("rows", "role") else "right")
+        for row, by_role in counts.items():
+            for role, m in by_role.items():
+                table.add_row(
+                    row, role, str(m["utterances"]), str(m["transferable"]), f"{100 * m['share']:.2f}"
+                )
+        console.print(table)
+        return
+    report = _run(lambda: silver_report(dataset, n_folds=n_folds))
     if as_json:
         typer.echo(json.dumps(report, indent=2))
         return

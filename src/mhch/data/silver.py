@@ -98,6 +98,7 @@ def silver_report(dataset: LoadedDataset, n_folds: int = 5) -> dict[str, dict[st
 
     if not dataset.has_handoff_labels:
         raise ValueError(f"dataset {dataset.name!r} has no gold handoff labels to compare the rule with")
+    _check_sentiment(dataset)
     groups: dict[str, list[Dialogue]] = dict(dataset.parts)
     groups["pooled"] = dataset.all_dialogues()
     if "train" not in dataset.parts:  # the folds every public-subset run uses
@@ -107,3 +108,34 @@ def silver_report(dataset: LoadedDataset, n_folds: int = 5) -> dict[str, dict[st
         name: {role_name: silver_agreement(ds, role).to_dict() for role_name, role in ROLES_REPORTED.items()}
         for name, ds in groups.items()
     }
+
+
+def _check_sentiment(dataset: LoadedDataset) -> None:
+    if not any(u.sentiment is not None for d in dataset.all_dialogues() for u in d.utterances):
+        raise ValueError(f"dataset {dataset.name!r} has no gold sentiment labels for the rule to read")
+
+
+def silver_counts(dataset: LoadedDataset) -> dict[str, dict[str, dict[str, float | int]]]:
+    """What the rule labels in a dataset without gold handoff labels (``ssa-makeup-train``): per
+    part and pooled, row -> role -> utterances with sentiment, silver transferable, their share."""
+    _check_sentiment(dataset)
+    groups: dict[str, list[Dialogue]] = dict(dataset.parts)
+    if len(groups) > 1:
+        groups["pooled"] = dataset.all_dialogues()
+    report: dict[str, dict[str, dict[str, float | int]]] = {}
+    for name, dialogues in groups.items():
+        report[name] = {}
+        for role_name, role in ROLES_REPORTED.items():
+            labels = [
+                label
+                for d in dialogues
+                for u in d.utterances
+                if (role is None or u.role is role) and (label := silver_label(u)) is not None
+            ]
+            transferable = sum(label is Handoff.TRANSFERABLE for label in labels)
+            report[name][role_name] = {
+                "utterances": len(labels),
+                "transferable": transferable,
+                "share": round(transferable / len(labels), 6) if labels else 0.0,
+            }
+    return report
