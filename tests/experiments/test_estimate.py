@@ -83,7 +83,7 @@ def test_complete_runs_in_the_output_directory_set_the_cost_of_their_setting(
     assert b.seconds == pytest.approx(a.seconds)  # another mode: the same model's runs
     assert c.seconds == pytest.approx(c.epochs * c.steps_per_epoch * 1.0 + 60.0 + 4.0)
     assert "measured by complete runs" in estimate.source
-    assert any("this setting" in n for n in estimate.notes)
+    assert any("the same model, params, data, batch and extra data" in n for n in estimate.notes)
     assert any("the same model, data, batch and extra data" in n for n in estimate.notes)
     # a setting no run has measured falls back as before
     logreg = GridRun(name="d", config=RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))

@@ -252,6 +252,14 @@ def test_extra_data_that_cannot_apply_fails_when_the_grid_is_planned(
         expand(parse_grid(_one_run_grid(data, model, overrides), "x.toml"), is_available=everything)
 
 
+def test_extra_data_in_a_grid_of_two_datasets_says_to_split_it() -> None:
+    text = _one_run_grid("makeup2", "rssn", 'extra_train = "ssa-makeup-train"').replace(
+        'datasets = ["makeup2"]', 'datasets = ["makeup2", "clothing"]'
+    )
+    with pytest.raises(GridError, match="not of 'clothing'.*give each dataset a grid file of its own"):
+        expand(parse_grid(text, "x.toml"), is_available=everything)
+
+
 def test_silver_extra_dialogues_plan_for_a_model_without_a_user_network() -> None:
     overrides = 'extra_train = "ssa-makeup-train"\nextra_train_labels = "silver"'
     runs = expand(

@@ -442,9 +442,14 @@ def estimate_grid(
                 else ""
             )
             elsewhere = "" if found.machine == "on this CPU" else "; this machine may be faster or slower"
+            # not "this setting": labels, vectors and epochs do not change a step's cost, so are not keyed
+            alike = (
+                "the same model, params, data, batch and extra data"
+                if exact
+                else "the same model, data, batch and extra data"
+            )
             notes.append(
-                f"{config.model} on {config.data}: measured on {found.runs} complete run(s) of "
-                f"{'this setting' if exact else 'the same model, data, batch and extra data'} that "
+                f"{config.model} on {config.data}: measured on {found.runs} complete run(s) of {alike} that "
                 f"started {found.machine} ({found.cost.step_seconds:.2f} s per step{mlm}{elsewhere})"
             )
         if key not in costs:

@@ -344,7 +344,13 @@ def _make_config(
     try:  # before anything runs, not at the start of the run that names them
         check_extra_data(config, data)
     except ValueError as err:
-        raise GridError(f"{spec.source}: run {model} on {data}: {err}") from None
+        # overrides apply to every dataset of the grid, and extra data belongs to one of them
+        hint = (
+            "; extra data extends one dataset, so give each dataset a grid file of its own"
+            if len(spec.grid.datasets) > 1 and "in the word ids of" in str(err)
+            else ""
+        )
+        raise GridError(f"{spec.source}: run {model} on {data}: {err}{hint}") from None
     return config
 
 
