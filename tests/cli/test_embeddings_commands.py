@@ -76,7 +76,7 @@ def test_extra_text_gives_the_vectors_of_a_run_with_word2vec_extra_text(tmp_path
     assert from_run.tobytes() == matrix.tobytes()
 
     bad = CliRunner().invoke(app, [*args, "--extra-text", "clothing"])
-    assert bad.exit_code != 0 and "not a dataset that extends" in bad.output
+    assert bad.exit_code != 0 and "--extra-text 'clothing' is not a dataset that extends" in bad.output
 
 
 def test_more_passes_give_the_vectors_of_a_run_with_word2vec_epochs(

@@ -331,3 +331,8 @@ def test_the_train_command_says_what_the_extra_dialogues_add(corpus: Path, tmp_p
     )
     assert weighted.exit_code == 0, weighted.output
     assert "handoff labels silver" in weighted.output and "sentiment_loss_weight is 0" not in weighted.output
+
+
+def test_training_on_the_extension_itself_points_to_extra_train(corpus: Path) -> None:
+    with pytest.raises(ValueError, match="no eval or test part.*extends 'makeup2'.*extra_train"):
+        prepare_data(_config(corpus, data="ssa-makeup-train", extra_train=None))

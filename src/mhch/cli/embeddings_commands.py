@@ -74,7 +74,7 @@ def train_embeddings(
         if path.suffix != ".npy":
             raise ValueError(f"--out {path}: give a .npy file name (the record goes beside it as .json)")
         prepared = prepare_split(data, data_dir, fold, n_folds, parse_params(text, "--text"))
-        extra = load_extra_text(extra_text, prepared, data_dir)
+        extra = load_extra_text(extra_text, prepared, data_dir, option="--extra-text")
         matrix, record = split_vectors(prepared, params, extra)
         record_file = save_vectors(path, matrix, record)
     except LIBRARY_ERRORS as err:

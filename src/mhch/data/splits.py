@@ -14,7 +14,7 @@ import random
 from dataclasses import dataclass
 from typing import Literal
 
-from mhch.data.registry import LoadedDataset
+from mhch.data.registry import DATASETS, LoadedDataset
 from mhch.data.schema import Dialogue
 
 FOLD_SEED = 20221207
@@ -89,7 +89,14 @@ def make_split(dataset: LoadedDataset, fold: int = 0, n_folds: int = 5) -> Split
     if "train" in parts:
         missing = [p for p in ("eval", "test") if p not in parts]
         if missing:
-            raise ValueError(f"dataset {dataset.name!r} has a train part but no {' or '.join(missing)} part")
+            spec = DATASETS.get(dataset.name)
+            extends = spec.extends if spec is not None else None
+            hint = (
+                f" (it extends {extends!r}: add it to a run on that one with extra_train)" if extends else ""
+            )
+            raise ValueError(
+                f"dataset {dataset.name!r} has a train part but no {' or '.join(missing)} part{hint}"
+            )
         return Split(
             train=list(parts["train"]),
             validation=list(parts["eval"]),

@@ -92,15 +92,18 @@ class ExtraText:
         }
 
 
-def load_extra_text(name: str | None, data: PreparedData, data_dir: str | None) -> ExtraText | None:
+def load_extra_text(
+    name: str | None, data: PreparedData, data_dir: str | None, option: str = "word2vec_extra_text"
+) -> ExtraText | None:
     """The ``word2vec_extra_text`` dataset for a run on ``data``: one in its word ids (it extends
-    it) with no dialogue equal to a validation or test one of the split; None for no name."""
+    it) with no dialogue equal to a validation or test one of the split; None for no name. Errors
+    name ``option`` (the command line's own option, where one gave it)."""
     if name is None:
         return None
     added = data.extra
     if added is not None and added.name == name:  # loaded and checked already as extra_train
         return ExtraText(name, added.dialogues, added.fingerprint, added.vocab_size)
-    extension = load_extension("word2vec_extra_text", name, data.dataset_name, data.split, data_dir)
+    extension = load_extension(option, name, data.dataset_name, data.split, data_dir)
     return ExtraText(name, extension.all_dialogues(), extension.fingerprint, int(extension.vocab_size))
 
 
