@@ -40,6 +40,18 @@ def test_paper_table_ranks_ours_against_the_papers(summarise: ModuleType, tmp_pa
     assert "Kendall tau = 0.67" in lines[-1] and "Spearman rho = 0.80" in lines[-1]
 
 
+def test_tied_f1_shares_the_better_rank(summarise: ModuleType, tmp_path: Path) -> None:
+    """The paper's DialogueRNN and HBLSTM-CRF both have 59.0 F1 on Clothing; ours tie too here."""
+    for model, f1 in {"dialoguernn": 0.5, "hblstm-crf": 0.5, "dami": 0.6, "hrn": 0.4}.items():
+        for seed in (0, 1):
+            write_run(tmp_path, model, "clothing", seed, {"f1": f1})
+    lines = summarise.paper_table(summarise.load([str(tmp_path)]), 1, "clothing")
+    ranks = {
+        row.split(" | ")[0].strip("| "): row.split(" | ")[7] for row in lines[2:] if row.startswith("| ")
+    }
+    assert ranks == {"DAMI": "1 / 1", "DialogueRNN": "2 / 2", "HBLSTM-CRF": "2 / 2", "HRN": "4 / 4"}
+
+
 def test_the_command_line_prints_both_layouts(tmp_path: Path) -> None:
     for seed in (0, 1):
         write_run(tmp_path, "dami", "clothing", seed, {"f1": 0.5 + seed / 100})

@@ -584,11 +584,12 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
         rows.append((model, params, causality, len(values), degenerate, ours, paper, cells, d, vectors))
     # ranks by F1 (1 = best), ours over every row, the paper's over the rows it has
     ours_order = sorted(rows, key=lambda r: -r[5][0])
-    our_rank = {id(r): i + 1 for i, r in enumerate(ours_order)}
+    # tied F1 shares the better rank (1, 1, 3), on both sides
+    our_rank = {id(r): 1 + sum(o[5][0] > r[5][0] for o in rows) for r in rows}
     with_paper = [r for r in rows if r[6][0] is not None]
     # the paper ranks models, not our settings of them: a model run in two modes shares its rank
     paper_by_model: dict[str, float] = {r[0]: f for r in with_paper if (f := r[6][0]) is not None}
-    paper_rank = {m: i + 1 for i, m in enumerate(sorted(paper_by_model, key=lambda m: -paper_by_model[m]))}
+    paper_rank = {m: 1 + sum(f > paper_by_model[m] for f in paper_by_model.values()) for m in paper_by_model}
     header = ["model", "params", "data", "vectors", "mode", "n", "degenerate", "rank (ours / paper)"]
     for label in ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III"):
         header += [label, f"paper {label}"]
