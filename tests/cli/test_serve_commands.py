@@ -242,3 +242,39 @@ def test_a_port_in_use_is_refused_before_serving_is_announced(dami_causal_dir: P
     assert "serving" not in result.output
     result = runner.invoke(app, ["serve", str(dami_causal_dir), "--host", "no-such-host.invalid"])
     assert result.exit_code == 2 and "not an address of this machine" in result.output
+
+
+def test_threshold_finds_a_run_trained_on_a_relative_path_from_elsewhere(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """config.json keeps the --data path as given, so from another directory the file is not found:
+    the error says why and --data gives its path now; a file without transfers is refused."""
+    workdir = tmp_path / "work"
+    workdir.mkdir()
+    (workdir / "logs.jsonl").write_bytes(tiny_jsonl.read_bytes())
+    monkeypatch.chdir(workdir)
+    trained = runner.invoke(
+        app,
+        [
+            "train",
+            "--model",
+            "logreg",
+            "--data",
+            "logs.jsonl",
+            "--epochs",
+            "1",
+            "--out",
+            "run",
+            "--no-progress",
+        ],
+    )
+    assert trained.exit_code == 0, trained.output
+    monkeypatch.chdir(tmp_path)
+    lost = runner.invoke(app, ["threshold", "work/run", "--target", "f1"])
+    assert lost.exit_code == 2 and "relative to the directory it trained in" in lost.output, lost.output
+    found = runner.invoke(app, ["threshold", "work/run", "--target", "f1", "--data", "work/logs.jsonl"])
+    assert found.exit_code == 0, found.output
+    changed = tmp_path / "changed.jsonl"
+    changed.write_text("\n".join((workdir / "logs.jsonl").read_text().splitlines()[:-1]) + "\n")
+    refused = runner.invoke(app, ["threshold", "work/run", "--target", "f1", "--data", str(changed)])
+    assert refused.exit_code == 2 and "the data changed since the run trained on it" in refused.output

@@ -286,8 +286,12 @@ def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Pat
     assert "was already complete" not in trained.output
     again = runner.invoke(app, args)  # the same command again: says it trained nothing
     assert again.exit_code == 0 and f"{run_dir} was already complete" in again.output
+    assert "mhch threshold" not in trained.output  # it would refuse: nothing to choose a threshold on
+    assert "no transferable utterance to choose a threshold on" in trained.output
     chosen = runner.invoke(app, ["threshold", str(run_dir), "--target", "f1"])
     assert chosen.exit_code == 2 and "no transferable utterance, so f1 cannot tell" in chosen.output
+    bounded = runner.invoke(app, ["threshold", str(run_dir), "--target", "max_ic=0.4"])
+    assert bounded.exit_code == 2 and "no transferable utterance, so max_ic cannot tell" in bounded.output
     assert not (run_dir / "threshold.json").exists()
 
 

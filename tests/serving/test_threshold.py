@@ -76,6 +76,18 @@ def test_unreachable_target_and_bad_input() -> None:
         choose_threshold(LABELS, PROBS, "max_ic")
 
 
+def test_max_ic_never_picks_a_threshold_that_finds_no_transfer() -> None:
+    """IC is 0 when every error is a miss, so "never hand off" meets any max_ic: where nothing that
+    finds a transfer meets it, that is an error naming the lowest IC on offer, not a silent F1 of 0."""
+    labels, probs = [[0, 0, 1, 0]], [[0.9, 0.8, 0.7, 0.1]]  # two negatives above the one transfer
+    with pytest.raises(ThresholdTargetError, match=r"max_ic=0.4.*never hand off.*lowest IC .* is 1.0000"):
+        choose_threshold(labels, probs, "max_ic", 0.4)
+    loose = choose_threshold(labels, probs, "max_ic", 1.0)
+    assert loose.metrics["f1"] > 0 and loose.metrics["recall"] == 1.0
+    # without any transfer in the data, IC alone decides (nothing to find)
+    assert choose_threshold([[0, 0]], [[0.9, 0.1]], "max_ic", 0.0).metrics["ic"] == 0.0
+
+
 def test_parse_target() -> None:
     assert parse_target("max_ic=0.4") == ("max_ic", 0.4)
     assert parse_target("min-recall=0.8") == ("min_recall", 0.8)

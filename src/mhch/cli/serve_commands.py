@@ -172,6 +172,11 @@ def threshold_command(
     target: str = typer.Option(
         ..., "--target", help="f1, max_ic=V (invalid cost <= V) or min_recall=V, on the validation split."
     ),
+    data: str | None = typer.Option(
+        None,
+        "--data",
+        help="The run's data file where it is now, if not at the path the run names (same data).",
+    ),
     data_dir: str | None = typer.Option(None, "--data-dir", help="Where datasets live."),
 ) -> None:
     """Choose the decision threshold on validation data and record it in RUN/threshold.json."""
@@ -183,7 +188,7 @@ def threshold_command(
         if not run.is_dir():
             raise RunDirError(f"{run}: no such run directory")
         with run_lock(run):  # it writes RUN/threshold.json: not while a training writes the run
-            choice = calibrate_run(run, name, value, data_dir=data_dir)
+            choice = calibrate_run(run, name, value, data_dir=data_dir, data=data)
     except LIBRARY_ERRORS as err:
         raise _fail(err) from None
     m = choice.metrics

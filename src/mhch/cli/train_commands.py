@@ -317,10 +317,12 @@ def train(
 
     # metrics.json's flags (test and validation, at the run's threshold): a degenerate run's F1 is
     # 0 or its precision the base rate, however good its accuracy looks.
+    validation_labels = (meta.get("split_labels") or {}).get("validation") or {}
+    thresholdable = validation_labels.get("transferable", 1) > 0  # older runs: not recorded
     for key, where in (("degenerate", "the test split"), ("validation_degenerate", "the validation split")):
         kind = metrics.get(key)
         if kind:
-            warn(degenerate_warning(kind, where, threshold, run_dir))
+            warn(degenerate_warning(kind, where, threshold, run_dir, thresholdable=thresholdable))
 
 
 @commands.command("evaluate")

@@ -142,15 +142,23 @@ def degenerate(preds: Sequence[DialoguePrediction], threshold: float) -> Degener
     return "always_transfers" if all(decisions) else None
 
 
-def degenerate_warning(kind: str, where: str, threshold: float, run: Path | str | None = None) -> str:
-    """The one-line warning the CLI prints for a degenerate model, pointing to the fix."""
+def degenerate_warning(
+    kind: str, where: str, threshold: float, run: Path | str | None = None, thresholdable: bool = True
+) -> str:
+    """The one-line warning the CLI prints for a degenerate model, pointing to the fix: a
+    threshold chosen on validation data, unless that holds no transfer (``thresholdable`` False)."""
     what = "no utterance" if kind == "never_transfers" else "every utterance"
     command = f"mhch threshold {run if run is not None else 'RUN'} --target f1"
+    fix = (
+        f"choose a threshold on validation data with `{command}`, or retrain with handoff_class_weight set "
+        "when transfers are rare"
+        if thresholdable
+        else "the validation part has no transferable utterance to choose a threshold on: label some "
+        "transfers (or add dialogues that have them) and retrain"
+    )
     return (
         f"warning: degenerate predictions: the model marks {what} transferable on {where} at threshold "
-        f"{threshold:.4g} "
-        f"({kind}); choose a threshold on validation data with `{command}`, or retrain with "
-        "handoff_class_weight set when transfers are rare"
+        f"{threshold:.4g} ({kind}); {fix}"
     )
 
 

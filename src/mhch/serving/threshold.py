@@ -8,7 +8,8 @@ once and a threshold never sits exactly on a validation probability.
 Targets (among the thresholds that meet the target, the one with the best F1 wins; ties go
 to the threshold closest to 0.5):
   f1             no constraint: the F1-best threshold
-  max_ic=V       invalid cost IC = FP / (FP + FN) <= V (CEM paper, Eq. 10; 0 without errors)
+  max_ic=V       invalid cost IC = FP / (FP + FN) <= V (CEM paper, Eq. 10; 0 without errors),
+                 among thresholds that find a transfer (one that never hands off has IC 0)
   min_recall=V   recall of the transferable class >= V
 
 The choice is written to ``RUN/threshold.json`` (``{"threshold": p, ...}``), which
@@ -138,6 +139,24 @@ def choose_threshold(
         feasible = curve["ic"] <= value if target == "max_ic" else curve["recall"] >= value
     else:
         raise ValueError(f"unknown threshold target {target!r}; use one of {', '.join(TARGETS)}")
+    if target == "max_ic" and labels.sum() > 0:
+        # A threshold that finds no transfer (F1 0: every error a miss) has IC 0 and would always
+        # meet the bound: it must not be chosen as "meeting" it, for it never hands off.
+        finds = curve["f1"] > 0
+        if feasible.any() and not (feasible & finds).any():
+            lowest = int(np.flatnonzero(finds)[np.argmin(curve["ic"][finds])]) if finds.any() else None
+            where = (
+                f"; the lowest IC of a threshold that finds any is {curve['ic'][lowest]:.4f} at "
+                f"{curve['threshold'][lowest]:.4f} (F1 {curve['f1'][lowest]:.4f})"
+                if lowest is not None
+                else ""
+            )
+            raise ThresholdTargetError(
+                f"no threshold that finds a transfer reaches max_ic={value} on these {labels.size} "
+                f"utterances ({int(labels.sum())} transferable): only thresholds that never hand off do, "
+                f"since IC is 0 when every error is a miss{where}; try a larger max_ic, or --target f1"
+            )
+        feasible &= finds
     if not feasible.any():
         key = "ic" if target == "max_ic" else "recall"
         best = curve[key].min() if target == "max_ic" else curve[key].max()
@@ -173,10 +192,11 @@ def save_threshold(run_dir: Path, choice: ThresholdChoice, split: str = "validat
 
 
 def calibrate_run(
-    run_dir: Path, target: Target, value: float | None, data_dir: str | None = None
+    run_dir: Path, target: Target, value: float | None, data_dir: str | None = None, data: str | None = None
 ) -> ThresholdChoice:
     """Choose a threshold on the run's own validation split (same data, fold and text
-    preparation as training, with the run's saved vocabulary) and record it."""
+    preparation as training, with the run's saved vocabulary) and record it. ``data`` is where
+    the run's data file is now, if not at the path its config names (it must be the same data)."""
     from mhch.data.batching import beyond_limit
     from mhch.evaluation.evaluate import degenerate, predict
     from mhch.training.data import split_part_for_run
@@ -187,16 +207,16 @@ def calibrate_run(
         run.config,
         run.vocab,
         "validation",
+        data,
         data_dir=data_dir,
         trained_fingerprint=run.meta.get("data_fingerprint"),
+        same_data=data is not None,
     )
     labelled = [d for d in validation if d.has_labels]
     if not labelled:
         raise ValueError(f"{run_dir}: the validation split has no fully labelled dialogue")
-    if target != "max_ic" and not any(
-        u.label == Handoff.TRANSFERABLE for d in labelled for u in d.utterances
-    ):
-        raise ValueError(  # F1 is 0 and recall undefined at every threshold
+    if not any(u.label == Handoff.TRANSFERABLE for d in labelled for u in d.utterances):
+        raise ValueError(  # F1 is 0, recall undefined and IC 0 or 1 at every threshold
             f"{run_dir}: the validation split has no transferable utterance, so {target} cannot tell one "
             "threshold from another; nothing was recorded (it needs labelled transfers in validation)"
         )

@@ -211,6 +211,11 @@ def _same_file(a: str, b: str) -> bool:
     return pa.is_file() and pb.is_file() and pa.resolve() == pb.resolve()
 
 
+def _is_relative_file(name: str) -> bool:
+    path = Path(name)
+    return path.suffix in (".json", ".jsonl") and not path.expanduser().is_absolute()
+
+
 def split_part_for_run(
     config: RunConfig,
     vocab: Any | None,
@@ -219,22 +224,32 @@ def split_part_for_run(
     data_dir: str | None = None,
     *,
     trained_fingerprint: str | None = None,
+    same_data: bool = False,
 ) -> list[Dialogue]:
     """One part of the split a run was trained with (or of the same split protocol on
     another dataset ``data``), tokenised with the run's saved vocabulary where needed.
 
     With ``trained_fingerprint`` (the run's meta.json ``data_fingerprint``), the run's own data
     must still be what it trained on: a changed file splits differently, so its "test" part
-    could hold dialogues the run trained on."""
-    from mhch.data.registry import load_dataset
+    could hold dialogues the run trained on. ``same_data`` says ``data`` is the run's own file
+    at another path (checked like it)."""
+    from mhch.data.registry import MissingDataError, load_dataset
     from mhch.data.splits import make_split
 
     if part not in SPLIT_PARTS:
         raise ValueError(f"unknown split part {part!r}; choose one of {', '.join(SPLIT_PARTS)}")
-    dataset = load_dataset(
-        data or config.data, data_dir=data_dir if data_dir is not None else config.data_dir
-    )
-    own_data = data is None or data == config.data or _same_file(data, config.data)
+    try:
+        dataset = load_dataset(
+            data or config.data, data_dir=data_dir if data_dir is not None else config.data_dir
+        )
+    except MissingDataError as err:
+        if data is None and _is_relative_file(config.data):
+            raise MissingDataError(
+                f"{err} (the run's config.json names it relative to the directory it trained in: run "
+                "from there, or give --data with its path now)"
+            ) from None
+        raise
+    own_data = same_data or data is None or data == config.data or _same_file(data, config.data)
     if own_data and trained_fingerprint is not None and dataset.fingerprint != trained_fingerprint:
         raise ValueError(
             f"{data or config.data}: the data changed since the run trained on it (fingerprint "
