@@ -55,7 +55,14 @@ def test_faithful_model_is_refused_by_predictor_and_serve(dami_faithful_dir: Pat
     assert "mode 'faithful'" in result.output and "mode=causal" in result.output
 
 
-def test_threshold_command_records_and_is_used(dami_causal_dir: Path) -> None:
+@pytest.fixture(scope="module")
+def dami_causal_fold1_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.set_num_threads(1)
+    return train_tiny_dami(tmp_path_factory.mktemp("dami-causal-fold1") / "run", "causal", fold=1)
+
+
+def test_threshold_command_records_and_is_used(dami_causal_fold1_dir: Path) -> None:
+    dami_causal_dir = dami_causal_fold1_dir  # its validation dialogue holds transfers
     result = runner.invoke(app, ["threshold", str(dami_causal_dir), "--target", "max_ic=0.5"])
     assert result.exit_code == 0, result.output
     record = json.loads((dami_causal_dir / THRESHOLD).read_text())

@@ -139,14 +139,16 @@ class LiveServer:
         self.sock.close()
 
 
-def train_tiny_dami(run_dir: Path, mode: str) -> Path:
-    """One epoch of a tiny DAMI on the raw-text fixture (jieba tokens, TF, POS, SnowNLP)."""
+def train_tiny_dami(run_dir: Path, mode: str, fold: int = 0) -> Path:
+    """One epoch of a tiny DAMI on the raw-text fixture (jieba tokens, TF, POS, SnowNLP). Fold 0's
+    validation dialogue has no transfer; fold 1's has 3 (to choose a threshold on)."""
     from mhch.training.trainer import train_run
 
     config = RunConfig(
         model="dami",
         data=str(FIXTURE),
         epochs=1,
+        fold=fold,
         n_folds=3,
         text={"min_count": 1},
         model_params={"embedding_dim": 8, "rnn_dim": 8, "dense_dim": 8, "mode": mode},
