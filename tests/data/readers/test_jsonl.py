@@ -96,6 +96,8 @@ def test_errors_name_file_and_line(tmp_path: Path) -> None:
         (lambda r: r["utterances"][0].update(role="robot"), "role must be 'customer' or 'agent'"),
         (lambda r: r["utterances"][0].update(token_ids=[1, -2]), "token_ids must be a list of non-negative"),
         (lambda r: r.update(satisfaction="happy"), "satisfaction must be one of"),
+        (lambda r: r.pop("id"), 'no "id"'),
+        (lambda r: r.update(id=True), "id must be a string, got true"),  # JSON's spelling, not Python's
     ],
 )
 def test_bad_records_are_rejected(change, message: str) -> None:
@@ -120,7 +122,7 @@ def test_every_problem_of_a_record_is_collected_and_the_error_names_the_format()
     assert [p.split(": ", 2)[1] for p in problems] == [
         "utterance 0",
         "utterance 1",
-        "satisfaction must be one of unsatisfied, met, well_satisfied or null, got 'happy'",
+        "satisfaction must be one of unsatisfied, met, well_satisfied or null, got \"happy\"",
     ]
     with pytest.raises(
         DatasetError,

@@ -41,6 +41,14 @@ _E = TypeVar("_E", bound=Enum)
 _T = TypeVar("_T")
 
 
+def _json(value: Any) -> str:
+    """A value as the file spells it (true, null, "x"), for error messages about JSON records."""
+    try:
+        return json.dumps(value, ensure_ascii=False)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
 def _name(value: Enum | None) -> str | None:
     return None if value is None else value.name.lower()
 
@@ -50,7 +58,7 @@ def _enum(cls: type[_E], value: Any, field: str, where: str) -> _E | None:
         return None
     if not isinstance(value, str) or value.upper() not in cls.__members__:
         allowed = ", ".join(m.lower() for m in cls.__members__)
-        raise DatasetError(f"{where}: {field} must be one of {allowed} or null, got {value!r}")
+        raise DatasetError(f"{where}: {field} must be one of {allowed} or null, got {_json(value)}")
     return cls.__members__[value.upper()]
 
 
@@ -79,7 +87,7 @@ def _role(value: Any, where: str) -> Role:
         return Role(value.lower() if isinstance(value, str) else value)
     except ValueError:
         allowed = " or ".join(repr(r.value) for r in Role)
-        raise DatasetError(f"{where}: role must be {allowed}, got {value!r}") from None
+        raise DatasetError(f"{where}: role must be {allowed}, got {_json(value)}") from None
 
 
 def _is_number(value: Any) -> bool:
@@ -179,11 +187,13 @@ def parse_record(record: Any, where: str) -> tuple[Dialogue | None, list[str]]:
     if FORMAT_KEY in record and record[FORMAT_KEY] != FORMAT_VERSION:
         problems.add(
             f'{where}: "{FORMAT_KEY}" is the format version and must be {FORMAT_VERSION} (or left out), '
-            f"got {record[FORMAT_KEY]!r}"
+            f"got {_json(record[FORMAT_KEY])}"
         )
     dialogue_id = record.get("id")
-    if not isinstance(dialogue_id, str):
-        problems.add(f"{where}: id must be a string, got {dialogue_id!r}")
+    if "id" not in record:
+        problems.add(f'{where}: no "id" (every dialogue needs a string id, e.g. "id": "chat-0001")')
+    elif not isinstance(dialogue_id, str):
+        problems.add(f"{where}: id must be a string, got {_json(dialogue_id)}")
     raw_utterances = record.get("utterances")
     utterances: list[Utterance | None] = []
     if raw_utterances is None and "session" in record:
