@@ -164,7 +164,13 @@ def evaluate(
     run = load_run(Path(run_dir))
     cut = run.threshold if threshold is None else threshold
     dialogues = split_part_for_run(
-        run.config, run.vocab, split, data, data_dir, trained_fingerprint=run.meta.get("data_fingerprint")
+        run.config,
+        run.vocab,
+        split,
+        data,
+        data_dir,
+        trained_fingerprint=run.meta.get("data_fingerprint"),
+        trained_digest=run.meta.get("data_content_digest"),
     )
     preds = predict(run.model, dialogues, run.truncation)
     result: dict[str, Any] = dict(metrics_from_predictions(preds, cut))

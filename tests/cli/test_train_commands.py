@@ -347,3 +347,42 @@ def test_documented_settings_keep_the_plain_name_and_an_older_run_is_found_again
         "run directory: runs/logreg-tiny-fold0-seed0\n" in again.output and "already complete" in again.output
     )
     assert [p.name for p in (tmp_path / "runs").iterdir()] == [legacy.name]
+
+
+def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
+    tiny_jsonl: Path, tmp_path: Path
+) -> None:
+    """The fingerprint is of the file's bytes; the same dialogues re-saved (Windows line endings, a
+    BOM) match the run's content digest, so evaluate goes on; a changed label does not."""
+    data = tmp_path / "logs.jsonl"
+    data.write_bytes(tiny_jsonl.read_bytes())
+    run_dir = tmp_path / "run"
+    runner = CliRunner()
+    trained = runner.invoke(
+        app,
+        [
+            "train",
+            "--model",
+            "logreg",
+            "--data",
+            str(data),
+            "--epochs",
+            "1",
+            "--out",
+            str(run_dir),
+            "--no-progress",
+        ],
+    )
+    assert trained.exit_code == 0, trained.output
+    meta = json.loads((run_dir / "meta.json").read_text())
+    assert len(meta["data_content_digest"]) == 64
+    text = tiny_jsonl.read_text(encoding="utf-8")
+    data.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode("utf-8"))
+    again = runner.invoke(app, ["evaluate", str(run_dir), "--json"])
+    assert again.exit_code == 0, again.output
+    records = [json.loads(line) for line in text.splitlines()]
+    labelled = next(u for r in records for u in r["utterances"] if u.get("label") == "normal")
+    labelled["label"] = "transferable"
+    data.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
+    changed = runner.invoke(app, ["evaluate", str(run_dir)])
+    assert changed.exit_code == 2 and "the data changed since the run trained on it" in changed.output

@@ -364,6 +364,7 @@ def evaluate_command(
             data,
             data_dir,
             trained_fingerprint=loaded.meta.get("data_fingerprint"),
+            trained_digest=loaded.meta.get("data_content_digest"),
         )
         preds = predict(loaded.model, dialogues, loaded.truncation)
         metrics: dict[str, Any] = dict(metrics_from_predictions(preds, cut))

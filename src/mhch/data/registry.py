@@ -438,7 +438,22 @@ def load_json_file(path: Path) -> LoadedDataset:
         fingerprint=_fingerprint([(path.name, sha256_file(path))]),
         files=[str(path)],
         has_handoff_labels=any(u.label is not None for d in dialogues for u in d.utterances),
+        details={"content_digest": dialogues_digest(dialogues)},
     )
+
+
+def dialogues_digest(dialogues: list[Dialogue]) -> str:
+    """sha256 of what was read (every dialogue as an mhch record, in order), not of the file's
+    bytes: the same dialogues with other line endings, a BOM or another file name agree."""
+    import json
+
+    from mhch.data.readers.jsonl import dialogue_to_record
+
+    digest = hashlib.sha256()
+    for d in dialogues:
+        digest.update(json.dumps(dialogue_to_record(d), sort_keys=True, ensure_ascii=False).encode())
+        digest.update(b"\n")
+    return digest.hexdigest()
 
 
 _LOADERS: dict[str, Callable[[DatasetSpec, Path], LoadedDataset]] = {

@@ -210,6 +210,7 @@ def calibrate_run(
         data,
         data_dir=data_dir,
         trained_fingerprint=run.meta.get("data_fingerprint"),
+        trained_digest=run.meta.get("data_content_digest"),
         same_data=data is not None,
     )
     labelled = [d for d in validation if d.has_labels]

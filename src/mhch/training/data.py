@@ -28,6 +28,9 @@ class PreparedData:
     fingerprint: str
     vocab: Any | None  # mhch.text Vocabulary for raw-text data, else None
     extra: Any | None = None  # mhch.training.extra_train.ExtraTrain: dialogues added to training
+    # sha256 of the dialogues read from a .json/.jsonl file (LoadedDataset.details), else None: the
+    # same data re-saved (line endings, BOM, name) still matches where the fingerprint does not
+    content_digest: str | None = None
 
     @property
     def training_dialogues(self) -> list[Dialogue]:
@@ -199,7 +202,18 @@ def prepare_split(
         data_info=info,
         fingerprint=dataset.fingerprint,
         vocab=vocab,
+        content_digest=dataset.details.get("content_digest"),
     )
+
+
+def matches_trained_data(
+    fingerprint: str, content_digest: str | None, trained_fingerprint: str | None, trained_digest: str | None
+) -> bool:
+    """Whether data read now is what a run trained on: the same fingerprint, or (a dialogue file
+    saved again with other line endings, a BOM or another name) the same dialogues read."""
+    if trained_fingerprint is None or fingerprint == trained_fingerprint:
+        return True
+    return content_digest is not None and content_digest == trained_digest
 
 
 SPLIT_PARTS = ("train", "validation", "test")
@@ -224,6 +238,7 @@ def split_part_for_run(
     data_dir: str | None = None,
     *,
     trained_fingerprint: str | None = None,
+    trained_digest: str | None = None,
     same_data: bool = False,
 ) -> list[Dialogue]:
     """One part of the split a run was trained with (or of the same split protocol on
@@ -232,7 +247,8 @@ def split_part_for_run(
     With ``trained_fingerprint`` (the run's meta.json ``data_fingerprint``), the run's own data
     must still be what it trained on: a changed file splits differently, so its "test" part
     could hold dialogues the run trained on. ``same_data`` says ``data`` is the run's own file
-    at another path (checked like it)."""
+    at another path (checked like it); ``trained_digest`` (meta.json ``data_content_digest``)
+    accepts a dialogue file saved again with the same dialogues."""
     from mhch.data.registry import MissingDataError, load_dataset
     from mhch.data.splits import make_split
 
@@ -250,10 +266,14 @@ def split_part_for_run(
             ) from None
         raise
     own_data = same_data or data is None or data == config.data or _same_file(data, config.data)
-    if own_data and trained_fingerprint is not None and dataset.fingerprint != trained_fingerprint:
+    digest = dataset.details.get("content_digest")
+    if own_data and not matches_trained_data(
+        dataset.fingerprint, digest, trained_fingerprint, trained_digest
+    ):
+        was = (trained_fingerprint or "")[:12]
         raise ValueError(
             f"{data or config.data}: the data changed since the run trained on it (fingerprint "
-            f"{trained_fingerprint[:12]} -> {dataset.fingerprint[:12]}), so its {part} part is no longer "
+            f"{was} -> {dataset.fingerprint[:12]}), so its {part} part is no longer "
             "the one held out from training; retrain on the new file, or point --data at the original"
         )
     split = make_split(dataset, fold=config.fold, n_folds=config.n_folds)

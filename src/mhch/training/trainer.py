@@ -51,7 +51,7 @@ from mhch.training.checkpoint import (
 )
 from mhch.training.config import RunConfig
 from mhch.training.dami_shuffle import dami_misaligned_epoch
-from mhch.training.data import PreparedData, data_info_to_dict, prepare_data
+from mhch.training.data import PreparedData, data_info_to_dict, matches_trained_data, prepare_data
 from mhch.training.pretraining import mlm_corpus, pretrain_masked_lm, pretraining_meta
 from mhch.training.rundir import (
     BEST_WEIGHTS,
@@ -228,6 +228,7 @@ def _meta(
         "data": data.dataset_name,
         "data_format": data.dataset_format,
         "data_fingerprint": data.fingerprint,
+        "data_content_digest": data.content_digest,
         "protocol": data.protocol,
         "fold": getattr(split, "fold", config.fold),
         "n_folds": getattr(split, "n_folds", config.n_folds),
@@ -373,7 +374,10 @@ def _write_run_files(
     meta_path = run_dir / META
     if meta_path.exists():
         saved_meta = read_json(meta_path, "run metadata")
-        if saved_meta.get("data_fingerprint") != data.fingerprint:
+        trained = saved_meta.get("data_fingerprint")
+        if trained is None or not matches_trained_data(
+            data.fingerprint, data.content_digest, trained, saved_meta.get("data_content_digest")
+        ):
             raise RunConfigMismatch(
                 f"{run_dir}: the data changed since this run started (fingerprint "
                 f"{saved_meta.get('data_fingerprint')} -> {data.fingerprint}); refusing to resume"

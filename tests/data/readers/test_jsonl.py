@@ -122,7 +122,7 @@ def test_every_problem_of_a_record_is_collected_and_the_error_names_the_format()
     assert [p.split(": ", 2)[1] for p in problems] == [
         "utterance 0",
         "utterance 1",
-        "satisfaction must be one of unsatisfied, met, well_satisfied or null, got \"happy\"",
+        'satisfaction must be one of unsatisfied, met, well_satisfied or null, got "happy"',
     ]
     with pytest.raises(
         DatasetError,
