@@ -386,3 +386,31 @@ def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
     data.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
     changed = runner.invoke(app, ["evaluate", str(run_dir)])
     assert changed.exit_code == 2 and "the data changed since the run trained on it" in changed.output
+
+
+def test_a_mixed_language_corpus_is_said_where_auto_gave_it_one_path(tmp_path: Path) -> None:
+    """The raw fixture is half Chinese, half English: language=auto takes one path for all of it
+    (its sentiment scorer and POS), so the run says so; an explicit language says nothing."""
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "raw_dialogues.jsonl"
+    base = [
+        "train",
+        "--model",
+        "logreg",
+        "--data",
+        str(fixture),
+        "--n-folds",
+        "3",
+        "--epochs",
+        "1",
+        "--no-progress",
+    ]
+    auto = CliRunner().invoke(app, [*base, "--text", "min_count=1", "--out", str(tmp_path / "a")])
+    assert auto.exit_code == 0, auto.output
+    meta = json.loads((tmp_path / "a" / "meta.json").read_text())
+    share = meta["text_language"]["chinese_share"]
+    assert 0.1 <= share <= 0.9 and meta["text_language"]["corpus"] in ("zh", "en")
+    assert f"{100 * share:.0f}% of the training utterances hold Chinese characters" in auto.output
+    zh = CliRunner().invoke(
+        app, [*base, "--text", "min_count=1", "--text", "language=zh", "--out", str(tmp_path / "z")]
+    )
+    assert zh.exit_code == 0 and "hold Chinese characters" not in zh.output

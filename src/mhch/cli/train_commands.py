@@ -144,6 +144,29 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
+# language=auto gives a corpus one path; a share of Chinese utterances in this band is a mixed corpus
+MIXED_LANGUAGE_BAND = (0.1, 0.9)
+
+
+def mixed_language_note(meta: dict[str, Any], text: dict[str, Any]) -> str | None:
+    """A note where language=auto chose one language path for a corpus that mixes both."""
+    language = meta.get("text_language") or {}
+    share = language.get("chinese_share")
+    if text.get("language", "auto") != "auto" or share is None:
+        return None
+    low, high = MIXED_LANGUAGE_BAND
+    if not low <= share <= high:
+        return None
+    corpus = language.get("corpus")
+    path = "VADER sentiment, no POS feature" if corpus == "en" else "SnowNLP sentiment and jieba POS"
+    other = "zh" if corpus == "en" else "en"
+    return (
+        f"note: {100 * share:.0f}% of the training utterances hold Chinese characters, and language=auto "
+        f"gave the whole corpus the {corpus!r} path ({path}); where the other language matters more, "
+        f"retrain with --text language={other} (docs/own-data.md)"
+    )
+
+
 def extra_train_lines(meta: dict[str, Any]) -> list[str]:
     """What a run's meta.json says of its extra training dialogues, for the terminal: how many,
     with which handoff labels, and a note where they can teach the model little."""
@@ -307,6 +330,9 @@ def train(
     from mhch.training.rundir import META, read_json
 
     meta = read_json(Path(run_dir) / META, "run metadata")
+    mixed = mixed_language_note(meta, config.text)
+    if mixed:
+        warn(mixed)
     for line in extra_train_lines(meta):
         if line.startswith("note:"):
             warn(line)

@@ -161,13 +161,18 @@ def _path(options: TextOptions, corpus: CorpusLanguage) -> _Path:
     return _Path(options, corpus, features, options.thresholds(corpus))
 
 
+def chinese_share(texts: Iterable[str]) -> float | None:
+    """The share of non-blank texts that hold a CJK ideograph (None without any text)."""
+    texts = [t for t in texts if t.strip()]
+    return sum(detect_language(t) == "zh" for t in texts) / len(texts) if texts else None
+
+
 def corpus_language(texts: Iterable[str], language: str) -> CorpusLanguage:
     """The language whose sentiment scorer and POS path a corpus gets (see the module docstring)."""
     if language in ("zh", "en"):
         return language  # type: ignore[return-value]
-    texts = [t for t in texts if t.strip()]
-    chinese = sum(detect_language(t) == "zh" for t in texts)
-    return "zh" if texts and chinese >= CHINESE_SHARE * len(texts) else "en"
+    share = chinese_share(texts)
+    return "zh" if share is not None and share >= CHINESE_SHARE else "en"
 
 
 def _saved_path(vocab: Vocabulary, text_options: TextOptions | dict[str, Any] | None) -> _Path:

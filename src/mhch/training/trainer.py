@@ -203,6 +203,21 @@ def label_counts(dialogues: Sequence[Dialogue]) -> dict[str, int]:
     return {"labelled": len(labels), "transferable": sum(label == Handoff.TRANSFERABLE for label in labels)}
 
 
+def _text_language(data: PreparedData) -> dict[str, Any] | None:
+    """For raw text: the language path the corpus got (its sentiment scorer and POS) and the share
+    of training utterances with Chinese characters it was chosen from, so a mixed corpus is seen."""
+    if data.vocab is None:
+        return None
+    from mhch.text.prepare import CORPUS_LANGUAGE_KEY, chinese_share
+
+    texts = [u.text for d in data.split.train for u in d.utterances if u.text]
+    share = chinese_share(texts)
+    return {
+        "corpus": data.vocab.text_options.get(CORPUS_LANGUAGE_KEY),
+        "chinese_share": None if share is None else round(share, 4),
+    }
+
+
 def _meta(
     config: RunConfig,
     data: PreparedData,
@@ -251,6 +266,7 @@ def _meta(
             model, split.train, data.extra, data.extra is not None and data.extra.in_epochs
         ),
         "raw_text": data.vocab is not None,  # serving such a run needs its vocab.json
+        "text_language": _text_language(data),
         "code_version": code_version(),
         "torch_version": torch.__version__,
         "environment": environment(),  # where the run started (a resumed run may finish elsewhere)
