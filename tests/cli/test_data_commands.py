@@ -115,7 +115,7 @@ def test_validate_lists_every_problem_and_exits_1(tmp_path: Path) -> None:
     path.write_text(f"{json.dumps(good)}\n{json.dumps(bad)}\n", encoding="utf-8")
     result = runner.invoke(app, ["data", "validate", str(path)])
     assert result.exit_code == 1, result.output
-    assert f"{path}:2 (dialogue 1): utterance 0: role must be 'customer' or 'agent'" in result.output
+    assert f'{path}:2 (dialogue 1): utterance 0: role must be "customer" or "agent"' in result.output
     assert f"{path}:2 (dialogue 1): utterance 0: label must be one of normal, transferable" in result.output
     assert "2 JSON records, format mhch-jsonl: 2 problem(s)" in result.output
     path.write_text(f"{json.dumps(good)}\n", encoding="utf-8")

@@ -255,7 +255,7 @@ def test_threshold_finds_a_run_trained_on_a_relative_path_from_elsewhere(
     tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """config.json keeps the --data path as given, so from another directory the file is not found:
-    the error says why and --data gives its path now; a file without transfers is refused."""
+    the error says why and threshold's --data gives its path now, checked: a changed file is refused."""
     workdir = tmp_path / "work"
     workdir.mkdir()
     (workdir / "logs.jsonl").write_bytes(tiny_jsonl.read_bytes())
@@ -279,6 +279,10 @@ def test_threshold_finds_a_run_trained_on_a_relative_path_from_elsewhere(
     monkeypatch.chdir(tmp_path)
     lost = runner.invoke(app, ["threshold", "work/run", "--target", "f1"])
     assert lost.exit_code == 2 and "relative to the directory it trained in" in lost.output, lost.output
+    assert "give --data with its path now" in lost.output
+    # evaluate's --data evaluates other data, unchecked: it is not offered as the way to the run's own
+    lost_evaluate = runner.invoke(app, ["evaluate", "work/run"])
+    assert lost_evaluate.exit_code == 2 and "run from there)" in lost_evaluate.output, lost_evaluate.output
     found = runner.invoke(app, ["threshold", "work/run", "--target", "f1", "--data", "work/logs.jsonl"])
     assert found.exit_code == 0, found.output
     changed = tmp_path / "changed.jsonl"

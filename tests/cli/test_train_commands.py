@@ -380,12 +380,17 @@ def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
     data.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode("utf-8"))
     again = runner.invoke(app, ["evaluate", str(run_dir), "--json"])
     assert again.exit_code == 0, again.output
+    retrain = ["train", "--model", "logreg", "--data", str(data), "--epochs", "1", "--out", str(run_dir)]
+    finished = runner.invoke(app, [*retrain, "--no-progress"])  # the finished run: its metrics, not a refusal
+    assert finished.exit_code == 0 and "was already complete" in finished.output, finished.output
     records = [json.loads(line) for line in text.splitlines()]
     labelled = next(u for r in records for u in r["utterances"] if u.get("label") == "normal")
     labelled["label"] = "transferable"
     data.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
     changed = runner.invoke(app, ["evaluate", str(run_dir)])
     assert changed.exit_code == 2 and "the data changed since the run trained on it" in changed.output
+    refused = runner.invoke(app, [*retrain, "--no-progress"])
+    assert refused.exit_code == 2 and "changed since this run finished" in refused.output
 
 
 def test_a_mixed_language_corpus_is_said_where_auto_gave_it_one_path(tmp_path: Path) -> None:

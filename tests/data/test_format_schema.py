@@ -134,7 +134,7 @@ def test_validate_file_names_every_problem_by_line(tmp_path: Path) -> None:
         "6",
     ]
     assert "utterance 0: label must be one of normal, transferable or null" in report.problems[0]
-    assert "utterance 1: role must be 'customer' or 'agent'" in report.problems[1]
+    assert 'utterance 1: role must be "customer" or "agent"' in report.problems[1]
     assert "invalid JSON" in report.problems[2] and "senti code 9" in report.problems[3]
     assert 'an mhch dialogue needs an "utterances" list' in report.problems[4]
     assert report.format == "mixed"

@@ -170,8 +170,13 @@ def test_a_run_directory_trained_on_other_data_stops_the_grid(
     shutil.copytree(local_out / "runs", out / "runs")
     victim = sorted((out / "runs").iterdir())[0]
     meta = json.loads((victim / "meta.json").read_text())
-    (victim / "meta.json").write_text(json.dumps(meta | {"data_fingerprint": "0" * 64}))
     args = ["reproduce", "--grid", str(grid_file), "--out", str(out), "--dry-run", "--no-calibrate"]
+    # other bytes, the same dialogues (the file saved again with CRLF, say): still the run's data
+    (victim / "meta.json").write_text(json.dumps(meta | {"data_fingerprint": "0" * 64}))
+    resaved = CliRunner().invoke(app, args)
+    assert resaved.exit_code == 0 and "trained on other data" not in resaved.output, resaved.output
+    edited = meta | {"data_fingerprint": "0" * 64, "data_content_digest": "1" * 64}
+    (victim / "meta.json").write_text(json.dumps(edited))
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, result.output
     assert f"{victim.name}: its complete run trained on other data" in result.output

@@ -318,21 +318,30 @@ def test_the_train_command_says_what_the_extra_dialogues_add(corpus: Path, tmp_p
     assert f"extra training dialogues: {n} of ssa-makeup-train, handoff labels none" in plain.output
     assert "sentiment_loss_weight is 0" in plain.output
     weighted = CliRunner().invoke(
-        app,
-        [
-            *base,
-            "--param",
-            "sentiment_loss_weight=0.3",
-            "--extra-train-labels",
-            "silver",
-            "--out",
-            str(tmp_path / "b"),
-        ],
+        app, [*base, "--param", "sentiment_loss_weight=0.3", "--out", str(tmp_path / "b")]
     )
-    assert weighted.exit_code == 0, weighted.output
-    assert "handoff labels silver" in weighted.output and "sentiment_loss_weight is 0" not in weighted.output
+    assert weighted.exit_code == 0 and "sentiment_loss_weight is 0" not in weighted.output, weighted.output
+    silver = CliRunner().invoke(app, [*base, "--extra-train-labels", "silver", "--out", str(tmp_path / "c")])
+    assert silver.exit_code == 0, silver.output
+    assert "handoff labels silver" in silver.output and "sentiment_loss_weight is 0" not in silver.output
 
 
 def test_training_on_the_extension_itself_points_to_extra_train(corpus: Path) -> None:
     with pytest.raises(ValueError, match="no eval or test part.*extends 'makeup2'.*extra_train"):
         prepare_data(_config(corpus, data="ssa-makeup-train", extra_train=None))
+
+
+def test_a_model_with_training_statistics_counts_the_silver_dialogues_it_trains_on(
+    corpus: Path, tmp_path: Path
+) -> None:
+    """logreg's balanced class weight comes from what its epochs train on: with silver-labelled
+    extra dialogues, the fold's training part and those dialogues together."""
+    from mhch.models.logreg import _balanced_weight
+
+    config = _config(corpus, model="logreg", model_params={}, extra_train_labels="silver")
+    data = prepare_data(config)
+    assert data.extra is not None and data.extra.in_epochs
+    train_run(config, tmp_path / "run", progress=False)
+    meta = json.loads((tmp_path / "run" / "meta.json").read_text())
+    assert meta["handoff_class_weight"] == pytest.approx(_balanced_weight(data.training_dialogues))
+    assert _balanced_weight(data.training_dialogues) != pytest.approx(_balanced_weight(data.split.train))

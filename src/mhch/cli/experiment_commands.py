@@ -210,6 +210,10 @@ def summarise(
         raise fail(
             "--paper prints the paper's layout, without tests: leave out --reference / --reference-setting"
         )
+    if metrics and paper is not None:
+        raise fail(
+            "--metrics chooses the rows of the t-test tables, which --paper does not print; leave it out"
+        )
     if metrics and not (reference or reference_setting):
         raise fail("--metrics chooses the rows of the t-test tables; give --reference or --reference-setting")
     if with_claims and not reference:

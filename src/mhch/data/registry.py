@@ -87,6 +87,8 @@ class LoadedDataset:
     files: list[str]
     has_handoff_labels: bool
     details: dict[str, Any] = field(default_factory=dict)  # what a derivation reports (coverage)
+    # sha256 of the dialogues read from a .json/.jsonl file (dialogues_digest), else None
+    content_digest: str | None = None
 
     def all_dialogues(self) -> list[Dialogue]:
         return [d for part in self.parts.values() for d in part]
@@ -438,7 +440,7 @@ def load_json_file(path: Path) -> LoadedDataset:
         fingerprint=_fingerprint([(path.name, sha256_file(path))]),
         files=[str(path)],
         has_handoff_labels=any(u.label is not None for d in dialogues for u in d.utterances),
-        details={"content_digest": dialogues_digest(dialogues)},
+        content_digest=dialogues_digest(dialogues),
     )
 
 

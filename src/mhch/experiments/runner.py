@@ -92,6 +92,7 @@ def preflight(plan: Plan) -> None:
     import json
 
     from mhch.data.registry import load_dataset
+    from mhch.training.data import matches_trained_data
     from mhch.training.trainer import build_run_model, recorded_inputs
     from mhch.training.word_vectors import SOURCE_WORD2VEC, plan_word_vectors
 
@@ -123,7 +124,7 @@ def preflight(plan: Plan) -> None:
             build_run_model(config, data)
         except ValueError as err:
             problems.append(f"{where}: {err}")
-    fingerprints: dict[tuple[str, str | None], str | None] = {}
+    fingerprints: dict[tuple[str, str | None], tuple[str, str | None] | None] = {}
     for planned in plan.runs:
         meta_path = planned.run_dir / META
         if not meta_path.exists():
@@ -135,18 +136,19 @@ def preflight(plan: Plan) -> None:
         if not isinstance(meta, dict):
             continue
         config = planned.run.config
-        for what, name, saved in recorded_inputs(config, meta):
+        for what, name, saved, digest in recorded_inputs(config, meta):
             source = (name, config.data_dir)
             if source not in fingerprints:
                 try:
-                    fingerprints[source] = load_dataset(name, data_dir=config.data_dir).fingerprint
+                    dataset = load_dataset(name, data_dir=config.data_dir)
+                    fingerprints[source] = (dataset.fingerprint, dataset.content_digest)
                 except (ValueError, OSError):
                     fingerprints[source] = None  # missing: reported above (or its runs are all complete)
             current = fingerprints[source]
-            if current is not None and saved != current:
+            if current is not None and not matches_trained_data(*current, saved, digest):
                 problems.append(
                     f"{planned.run_dir.name}: its {planned.status} run trained on other {what} than {name} "
-                    f"holds now (fingerprint {saved[:12]} -> {current[:12]}); move it away or use another "
+                    f"holds now (fingerprint {saved[:12]} -> {current[0][:12]}); move it away or use another "
                     "--out"
                 )
     if problems:

@@ -388,13 +388,13 @@ _LIKE_FOR_LIKE_FIELDS = ("epochs", "batch_size", "lr", "weight_decay", "max_step
 def _unlike_note(
     key: Key, ref_key: Key, fields: dict[Key, dict] | None, configs: dict[Key, dict] | None
 ) -> str | None:
-    """A note where ``key`` is tested against the only reference setting there although its setting
-    sets a training field that the reference's config does not share (a batch-5 row whose batch-5
-    reference has not run yet). Each model's own documented values are no such field."""
+    """A note where ``key`` is tested against the only reference setting there although one of the
+    two settings sets a training field to a value the other does not share (a batch-5 row whose
+    batch-5 reference has not run yet). Each model's own documented values are no such field."""
     if fields is None or configs is None or key not in configs or ref_key not in configs:
         return None
     a, b = configs[key], configs[ref_key]
-    explicit = fields.get(key, {})
+    explicit = {*fields.get(key, {}), *fields.get(ref_key, {})}  # set by either side's setting
     differ = [
         f"{f} {a.get(f)} vs {b.get(f)}"
         for f in _LIKE_FOR_LIKE_FIELDS
@@ -584,8 +584,8 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
         rows.append((model, params, causality, len(values), degenerate, ours, paper, cells, d, vectors))
     # ranks by F1 (1 = best), ours over every row, the paper's over the rows it has
     ours_order = sorted(rows, key=lambda r: -r[5][0])
-    # tied F1 shares the better rank (1, 1, 3), on both sides
-    our_rank = {id(r): 1 + sum(o[5][0] > r[5][0] for o in rows) for r in rows}
+    # F1 tied as printed (one decimal) shares the better rank (1, 1, 3), on both sides
+    our_rank = {id(r): 1 + sum(round(o[5][0], 1) > round(r[5][0], 1) for o in rows) for r in rows}
     with_paper = [r for r in rows if r[6][0] is not None]
     # the paper ranks models, not our settings of them: a model run in two modes shares its rank
     paper_by_model: dict[str, float] = {r[0]: f for r in with_paper if (f := r[6][0]) is not None}

@@ -203,6 +203,11 @@ def calibrate_run(
     from mhch.training.rundir import load_run
 
     run = load_run(Path(run_dir))
+    if data is not None and not run.meta.get("data_fingerprint"):
+        raise ValueError(
+            f"{run_dir}: its meta.json records no data fingerprint, so --data {data} cannot be checked "
+            "against what it trained on; run from the directory it trained in instead"
+        )
     validation = split_part_for_run(
         run.config,
         run.vocab,
@@ -212,6 +217,7 @@ def calibrate_run(
         trained_fingerprint=run.meta.get("data_fingerprint"),
         trained_digest=run.meta.get("data_content_digest"),
         same_data=data is not None,
+        relocate_option="--data",
     )
     labelled = [d for d in validation if d.has_labels]
     if not labelled:

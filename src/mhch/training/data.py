@@ -202,7 +202,7 @@ def prepare_split(
         data_info=info,
         fingerprint=dataset.fingerprint,
         vocab=vocab,
-        content_digest=dataset.details.get("content_digest"),
+        content_digest=dataset.content_digest,
     )
 
 
@@ -240,6 +240,7 @@ def split_part_for_run(
     trained_fingerprint: str | None = None,
     trained_digest: str | None = None,
     same_data: bool = False,
+    relocate_option: str | None = None,
 ) -> list[Dialogue]:
     """One part of the split a run was trained with (or of the same split protocol on
     another dataset ``data``), tokenised with the run's saved vocabulary where needed.
@@ -248,7 +249,8 @@ def split_part_for_run(
     must still be what it trained on: a changed file splits differently, so its "test" part
     could hold dialogues the run trained on. ``same_data`` says ``data`` is the run's own file
     at another path (checked like it); ``trained_digest`` (meta.json ``data_content_digest``)
-    accepts a dialogue file saved again with the same dialogues."""
+    accepts a dialogue file saved again with the same dialogues. ``relocate_option`` names the
+    caller's option that gives the run's own file at another path, if it has one."""
     from mhch.data.registry import MissingDataError, load_dataset
     from mhch.data.splits import make_split
 
@@ -260,15 +262,15 @@ def split_part_for_run(
         )
     except MissingDataError as err:
         if data is None and _is_relative_file(config.data):
+            elsewhere = f", or give {relocate_option} with its path now" if relocate_option else ""
             raise MissingDataError(
                 f"{err} (the run's config.json names it relative to the directory it trained in: run "
-                "from there, or give --data with its path now)"
+                f"from there{elsewhere})"
             ) from None
         raise
     own_data = same_data or data is None or data == config.data or _same_file(data, config.data)
-    digest = dataset.details.get("content_digest")
     if own_data and not matches_trained_data(
-        dataset.fingerprint, digest, trained_fingerprint, trained_digest
+        dataset.fingerprint, dataset.content_digest, trained_fingerprint, trained_digest
     ):
         was = (trained_fingerprint or "")[:12]
         raise ValueError(

@@ -164,16 +164,20 @@ def _check_saved_identity(run_dir: Path, config: RunConfig) -> None:
             )
 
 
-def recorded_inputs(config: RunConfig, meta: dict[str, Any]) -> list[tuple[str, str, str]]:
-    """(what, dataset name, its fingerprint when the run trained) of every input dataset a run's
-    meta.json records: its data, extra training dialogues and word2vec extra text."""
+def recorded_inputs(config: RunConfig, meta: dict[str, Any]) -> list[tuple[str, str, str, str | None]]:
+    """(what, dataset name, its fingerprint when the run trained, its content digest or None) of
+    every input dataset a run's meta.json records: its data, extra training dialogues and word2vec
+    extra text. Only the data has a digest here: a dialogue file saved again with the same
+    dialogues still matches (:func:`mhch.training.data.matches_trained_data`)."""
     record = ((meta.get("word_vectors") or {}).get("record") or {}).get("extra_text") or {}
     inputs = (
-        ("data", config.data, meta.get("data_fingerprint")),
-        ("extra training data", config.extra_train, (meta.get("extra_train") or {}).get("fingerprint")),
-        ("word2vec extra text", config.word2vec_extra_text, record.get("fingerprint")),
+        ("data", config.data, meta.get("data_fingerprint"), meta.get("data_content_digest")),
+        ("extra training data", config.extra_train, (meta.get("extra_train") or {}).get("fingerprint"), None),
+        ("word2vec extra text", config.word2vec_extra_text, record.get("fingerprint"), None),
     )
-    return [(what, name, saved) for what, name, saved in inputs if name and isinstance(saved, str)]
+    return [
+        (what, name, saved, digest) for what, name, saved, digest in inputs if name and isinstance(saved, str)
+    ]
 
 
 def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
@@ -184,16 +188,16 @@ def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
 
     meta_path = run_dir / META
     meta = read_json(meta_path, "run metadata") if meta_path.exists() else {}
-    for what, name, saved in recorded_inputs(config, meta):
+    for what, name, saved, digest in recorded_inputs(config, meta):
         try:
-            current = load_dataset(name, data_dir=config.data_dir).fingerprint
+            current = load_dataset(name, data_dir=config.data_dir)
         except OSError:  # not here (another machine, a moved file): nothing to compare
             continue
-        if current != saved:
+        if not matches_trained_data(current.fingerprint, current.content_digest, saved, digest):
             raise RunConfigMismatch(
                 f"{run_dir}: the {what} ({name}) changed since this run finished (fingerprint {saved[:12]} "
-                f"-> {current[:12]}), so its metrics are of the old data; train into another --out directory "
-                "(or delete this run directory) to train on the new data"
+                f"-> {current.fingerprint[:12]}), so its metrics are of the old data; train into another "
+                "--out directory (or delete this run directory) to train on the new data"
             )
 
 
@@ -495,9 +499,9 @@ def _open_run(config: RunConfig, run_dir: Path, device: torch.device) -> _Run:
     _seed_everything(config.seed)
     data, word_vectors = resolve_word_vectors(config, prepare_data(config), run_dir)
     model, model_config = build_run_model(config, data)
-    # Statistics of the training part only (models/base.py contract); before _resume, which
-    # restores the same values from the checkpoint.
-    model.fit_training_part(data.split.train)
+    # Statistics of what the epochs train on (models/base.py contract: never validation or test),
+    # extra dialogues that join them included; before _resume, which restores the same values.
+    model.fit_training_part(data.training_dialogues)
     if config.handoff_class_weight is not None:  # an explicit weight wins over a model's own
         model.handoff_class_weight = config.handoff_class_weight  # read by the model's loss
     model.to(device)

@@ -93,7 +93,7 @@ def test_errors_name_file_and_line(tmp_path: Path) -> None:
         (lambda r: r["utterances"][0].update(token_ids=None, text=None), "needs text .* or token_ids"),
         (lambda r: r["utterances"][0].pop("role"), "utterance 0: no role"),
         (lambda r: r.update(utterances=[]), "has no utterances"),
-        (lambda r: r["utterances"][0].update(role="robot"), "role must be 'customer' or 'agent'"),
+        (lambda r: r["utterances"][0].update(role="robot"), 'role must be "customer" or "agent"'),
         (lambda r: r["utterances"][0].update(token_ids=[1, -2]), "token_ids must be a list of non-negative"),
         (lambda r: r.update(satisfaction="happy"), "satisfaction must be one of"),
         (lambda r: r.pop("id"), 'no "id"'),

@@ -86,7 +86,7 @@ def _role(value: Any, where: str) -> Role:
     try:  # read case-insensitively, as the enums are ("Customer" from a spreadsheet)
         return Role(value.lower() if isinstance(value, str) else value)
     except ValueError:
-        allowed = " or ".join(repr(r.value) for r in Role)
+        allowed = " or ".join(_json(r.value) for r in Role)
         raise DatasetError(f"{where}: role must be {allowed}, got {_json(value)}") from None
 
 
