@@ -111,7 +111,7 @@ def test_the_metrics_option_chooses_the_tested_rows(tmp_path: Path) -> None:
     typo = CliRunner().invoke(app, [*args, "--metrics", "f1,gt4"])
     assert typo.exit_code != 0 and "gt4 is not a metric" in typo.output and "macro_f1" in typo.output
     alone = CliRunner().invoke(app, ["summarise", str(tmp_path), "--metrics", "f1"])
-    assert alone.exit_code != 0 and "give --reference or --reference-setting" in alone.output
+    assert alone.exit_code != 0 and "give --reference, --reference-setting or --against" in alone.output
 
 
 def test_too_few_runs_and_an_unlike_only_reference_are_said(summarise: ModuleType, tmp_path: Path) -> None:
@@ -142,6 +142,29 @@ def test_a_default_field_in_a_lengthened_label_shows_its_value(summarise: Module
             (run / "config.json").write_text(json.dumps(config | {"batch_size": 128}))
     labels = sorted(k[3] for k in summarise.load([str(tmp_path)]))
     assert labels == [f"{FAKE}, batch_size=128", f"{FAKE}, batch_size=5"]  # RSSN's default is 128, not null
+
+
+def test_against_tests_each_setting_against_its_twin_with_that_value(tmp_path: Path) -> None:
+    """--against batch_size=16: the batch-5 rows against the batch-16 rows of the same model,
+    data, vectors and other fields, paired by seed; a setting that also differs in lr has no twin."""
+    for seed in (0, 1, 2):
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.40 + seed / 100})  # batch 16
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.45 + seed / 50}, batch_size=5)
+        write_run(tmp_path, "dami", "makeup2", seed, {"f1": 0.3}, batch_size=5, params={"x": 1})
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--against", "batch_size=16", "--metrics", "f1"]
+    )
+    assert result.exit_code == 0, result.output
+    rows = [line.split(" | ") for line in result.output.splitlines() if " | f1 | " in line]
+    assert len(rows) == 1 and rows[0][2] == "rssn" and "batch_size=5" in rows[0][3]
+    assert rows[0][5] == "+6.0" and rows[0][6].endswith("(3)")  # 45, 47, 49 against 40, 41, 42
+    assert "mean diff vs the same setting with batch_size=16" in result.output
+    none = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch_size=64"])
+    assert none.exit_code == 0 and "no setting here has a twin with batch_size=64" in none.output
+    typo = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch=16"])
+    assert typo.exit_code != 0 and "no run here has a config field 'batch'" in typo.output
+    bare = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch_size"])
+    assert bare.exit_code != 0 and "give FIELD=VALUE" in bare.output
 
 
 def test_runs_of_two_settings_never_pool(summarise: ModuleType, tmp_path: Path) -> None:

@@ -191,6 +191,13 @@ def summarise(
         "--claims",
         help="With --reference: whether each CEM setting raises GT-T, lowers IC and keeps F1 (paired tests).",
     ),
+    against: str | None = typer.Option(
+        None,
+        "--against",
+        metavar="FIELD=VALUE",
+        help="Test every setting against its twin with this config value, e.g. batch_size=32 "
+        "(paired t-tests).",
+    ),
     metrics: list[str] | None = typer.Option(
         None,
         "--metrics",
@@ -214,8 +221,13 @@ def summarise(
         raise fail(
             "--metrics chooses the rows of the t-test tables, which --paper does not print; leave it out"
         )
-    if metrics and not (reference or reference_setting):
-        raise fail("--metrics chooses the rows of the t-test tables; give --reference or --reference-setting")
+    if paper is not None and against:
+        raise fail("--paper prints the paper's layout, without tests: leave out --against")
+    if metrics and not (reference or reference_setting or against):
+        raise fail(
+            "--metrics chooses the rows of the t-test tables; give --reference, --reference-setting "
+            "or --against"
+        )
     if with_claims and not reference:
         raise fail("--claims tests the CEM settings against a --reference model; give --reference")
     incomplete: list[Path] = []
@@ -230,6 +242,7 @@ def summarise(
             incomplete=incomplete,
             with_claims=with_claims,
             metrics=_split(metrics),
+            against=against,
         )
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None

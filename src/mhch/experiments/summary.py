@@ -33,6 +33,7 @@ import statistics
 import warnings
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 from scipy import stats
 
@@ -552,6 +553,60 @@ def setting_tests(
     return lines + (["", *notes] if notes else [])
 
 
+def parse_against(spec: str) -> tuple[str, Any]:
+    """ "batch_size=32" -> ("batch_size", 32): a config field and the value (JSON, else a string)
+    whose setting every other one is tested against."""
+    name, sep, raw = spec.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise SummaryError(f"--against {spec!r}: give FIELD=VALUE, e.g. batch_size=32")
+    try:
+        return name, json.loads(raw)
+    except ValueError:
+        return name, raw.strip()
+
+
+def field_tests(
+    groups: dict[Key, dict[tuple[int, int], dict]],
+    field: str,
+    value: Any,
+    fields: dict[Key, dict],
+    configs: dict[Key, dict],
+    metrics: tuple[str, ...] = TESTED,
+) -> list[str]:
+    """Every setting whose ``field`` is not ``value`` against its twin that has it: the same
+    model, data and vectors, and every other setting field equal (a batch-5 control against its
+    batch-32 grid). A setting without a twin is left out; one whose twin or itself has too few
+    runs gets a note."""
+    if not any(field in config for config in configs.values()):
+        raise SummaryError(f"--against: no run here has a config field {field!r}")
+    against = f"the same setting with {field}={json.dumps(value)}"
+    lines = _test_header(against)
+    notes: dict[str, None] = {}
+
+    def rest(k: Key) -> dict:
+        return {f: v for f, v in fields.get(k, {}).items() if f != field}
+
+    for key, runs in sorted(groups.items()):
+        if configs.get(key, {}).get(field) == value:
+            continue
+        twins = [
+            k
+            for k in groups
+            if k[:3] == key[:3] and configs.get(k, {}).get(field) == value and rest(k) == rest(key)
+        ]
+        if len(twins) != 1:
+            continue
+        ref = groups[twins[0]]
+        if len(runs) >= 2 and len(ref) >= 2:
+            lines += _test_rows(key, runs, ref, metrics=metrics)
+        else:
+            notes[_too_few(key, runs, ref, against)] = None
+    if len(lines) == 2 and not notes:
+        return [f"note: no setting here has a twin with {field}={json.dumps(value)} to be tested against"]
+    return lines + (["", *notes] if notes else [])
+
+
 def paper_datasets(number: int) -> tuple[str, ...]:
     """The datasets of the paper's Table 1 or 3, as mhch names them."""
     return {1: TABLE1, 3: TABLE3}[number].datasets
@@ -636,6 +691,7 @@ def summary_lines(
     incomplete: list[Path] | None = None,
     with_claims: bool = False,
     metrics: list[str] | None = None,
+    against: str | None = None,
 ) -> list[str]:
     """What `mhch summarise` prints: the setting table and the tests asked for (of ``metrics``, by
     default :data:`TESTED`), or (``paper``) the paper's Table 1 or 3 layout for ``data`` (by default
@@ -680,4 +736,7 @@ def summary_lines(
                 f"vectors here: {listed})"
             )
         lines += ["", *setting_tests(groups, *reference_setting, fields=fields, metrics=tested)]
+    if against:
+        field, value = parse_against(against)
+        lines += ["", *field_tests(groups, field, value, fields, configs, metrics=tested)]
     return lines
