@@ -379,7 +379,7 @@ def test_failure5_booleans_are_not_token_ids(id_service: tuple[httpx.Client, Han
             "nests deeper than 32",
         ),
         (b"[" * 100_000, "the limit is 20000"),
-        (b'{"role": "customer", "text": "hi"', "JSON decode error"),
+        (b'{"role": "customer", "text": "hi"', "body: not valid JSON at character 33"),
         (b"", "Field required"),
     ],
     ids=["invalid-utf8", "deeply-nested", "over-cap", "truncated-json", "empty"],
@@ -392,6 +392,16 @@ def test_failure6_unparseable_bodies_get_422_with_a_message(
         r = client.post(path, content=body, headers={"content-type": "application/json"})
         assert r.status_code in (413, 422) and message in r.json()["detail"], (path, r.status_code, r.text)
         assert (r.status_code == 413) == ("limit" in message)
+
+
+def test_a_json_body_sent_without_its_content_type_says_which_header(
+    service: tuple[httpx.Client, HandoffPredictor],
+) -> None:
+    client, _ = service
+    r = client.post(
+        "/score", content=b'{"utterances": [{"role": "customer", "text": "hi"}]}'
+    )  # as curl -d does
+    assert r.status_code == 422 and "Content-Type: application/json" in r.json()["detail"], r.text
 
 
 def test_failure11_dropped_conversations_say_what_happened(tiny_run: TinyRun) -> None:

@@ -253,8 +253,18 @@ def _decision(d: UtteranceDecision) -> DecisionOut:
 def _validation_message(err: RequestValidationError) -> str:
     parts = []
     for e in err.errors():
-        loc = ".".join(str(x) for x in e.get("loc", ()) if x not in ("body", "path"))
-        parts.append(f"{loc or 'body'}: {e.get('msg', 'invalid')}")
+        where = e.get("loc", ())
+        if e.get("type") == "json_invalid":  # FastAPI puts the character offset in the location
+            offset = next((x for x in where if isinstance(x, int)), None)
+            at = f" at character {offset}" if offset is not None else ""
+            reason = (e.get("ctx") or {}).get("error")
+            parts.append(f"body: not valid JSON{at}" + (f" ({reason})" if reason else ""))
+            continue
+        loc = ".".join(str(x) for x in where if x not in ("body", "path"))
+        message = f"{loc or 'body'}: {e.get('msg', 'invalid')}"
+        if not loc and isinstance(e.get("input"), str | bytes):  # a JSON body sent as form or text
+            message += " (send the JSON with the header Content-Type: application/json)"
+        parts.append(message)
     return "invalid request: " + "; ".join(parts)
 
 
