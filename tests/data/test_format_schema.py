@@ -234,6 +234,21 @@ def test_pretty_printed_dialogues_are_named_once_with_the_fix(tmp_path: Path) ->
         load_dataset(str(path))
 
 
+def test_validate_warns_of_text_the_service_would_refuse(tmp_path: Path) -> None:
+    from mhch.data.format_schema import LONG_TEXT_CHARS
+    from mhch.serving.app import ServiceLimits
+
+    assert ServiceLimits().max_text_chars == LONG_TEXT_CHARS  # the warning names the service's default
+    path = tmp_path / "long.jsonl"
+    record = {
+        "id": "chat-1",
+        "utterances": [_utterance("customer", "a" * (LONG_TEXT_CHARS + 1)), _utterance()],
+    }
+    path.write_text(json.dumps(record) + "\n")
+    (long,) = [w for w in validate_file(path).warnings if "longer than" in w]
+    assert f"{path}:1 utterance 0 ({LONG_TEXT_CHARS + 1} characters)" in long and "--max-text-chars" in long
+
+
 def test_validate_warns_of_what_reads_but_will_surprise(tmp_path: Path) -> None:
     path = tmp_path / "logs (1).jsonl"  # a browser download's name: the " (" is no line marker
     records = [

@@ -15,6 +15,7 @@ if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
 
 from mhch.cli.output import FEW_TRANSFERS, fail, warn
+from mhch.data.format_schema import LONG_TEXT_CHARS
 
 commands = typer.Typer()
 
@@ -63,7 +64,9 @@ def serve(
     max_utterances: int | None = typer.Option(
         None, "--max-utterances", help="Utterances per conversation, a memory guard (default 1000)."
     ),
-    max_text_chars: int = typer.Option(2000, "--max-text-chars", help="Longest utterance text accepted."),
+    max_text_chars: int = typer.Option(
+        LONG_TEXT_CHARS, "--max-text-chars", help="Longest utterance text accepted."
+    ),
     max_score_utterances: int = typer.Option(500, "--max-score-utterances", help="Utterances per /score."),
     # None: the predictor's defaults (mhch.serving.stepper; importing it here would load torch
     # for every command)

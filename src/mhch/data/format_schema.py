@@ -218,9 +218,15 @@ def _listed(items: list[str], limit: int = 3) -> str:
     return ", ".join(items[:limit]) + more
 
 
+# Longer utterances are rare in chat logs and refused by `mhch serve` by default (its
+# --max-text-chars; ServiceLimits takes its default from here)
+LONG_TEXT_CHARS = 2000
+
+
 def dialogue_warnings(read: list[tuple[str, Dialogue]]) -> list[str]:
     """Things a file may hold that read fine but that a user should hear of before training or
-    serving: repeated dialogue ids, empty utterances, and handoff labels that cannot train."""
+    serving: repeated dialogue ids, empty or very long utterances, and handoff labels that cannot
+    train."""
     warnings = []
     places: dict[str, list[str]] = {}
     for where, dialogue in read:
@@ -240,6 +246,18 @@ def dialogue_warnings(read: list[tuple[str, Dialogue]]) -> list[str]:
     ]
     if empty:
         warnings.append(f"{len(empty)} utterance(s) with empty text: {_listed(empty)}")
+    long = [
+        f"{where} utterance {i} ({len(u.text)} characters)"
+        for where, dialogue in read
+        for i, u in enumerate(dialogue.utterances)
+        if u.text is not None and len(u.text) > LONG_TEXT_CHARS
+    ]
+    if long:
+        warnings.append(
+            f"{len(long)} utterance(s) longer than {LONG_TEXT_CHARS} characters: {_listed(long)}; training "
+            "reads them (cut to the model's token slots), but `mhch serve` refuses such text with 413 unless "
+            "started with a larger --max-text-chars"
+        )
     labels = [u.label for _, d in read for u in d.utterances if u.label is not None]
     if read and not labels:
         warnings.append("no handoff labels: fine for `mhch predict`, but `mhch train` needs them")

@@ -35,6 +35,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from mhch.data.format_schema import LONG_TEXT_CHARS
 from mhch.serving.decisions import UtteranceDecision
 from mhch.serving.errors import (
     BudgetError,
@@ -68,7 +69,7 @@ ConversationId = Annotated[
 
 @dataclass(frozen=True)
 class ServiceLimits:
-    max_text_chars: int = 2000
+    max_text_chars: int = LONG_TEXT_CHARS
     max_token_ids: int = 2000
     max_score_utterances: int = 500  # per POST /score
     max_body_bytes: int = 1_000_000  # counted as the body arrives, with or without Content-Length
