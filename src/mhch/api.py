@@ -158,20 +158,12 @@ def evaluate(
     """All metrics of a run on a split of its data (or of ``data``), as ``mhch evaluate``,
     with ``degenerate`` ("never_transfers" / "always_transfers" / None)."""
     from mhch.evaluation.evaluate import degenerate, metrics_from_predictions, predict
-    from mhch.training.data import split_part_for_run
+    from mhch.training.data import split_part_of_run
     from mhch.training.rundir import load_run
 
     run = load_run(Path(run_dir))
     cut = run.threshold if threshold is None else threshold
-    dialogues = split_part_for_run(
-        run.config,
-        run.vocab,
-        split,
-        data,
-        data_dir,
-        trained_fingerprint=run.meta.get("data_fingerprint"),
-        trained_digest=run.meta.get("data_content_digest"),
-    )
+    dialogues = split_part_of_run(run, split, data, data_dir)
     preds = predict(run.model, dialogues, run.truncation)
     result: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
     result["degenerate"] = degenerate(preds, cut)

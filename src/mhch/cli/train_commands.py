@@ -373,7 +373,7 @@ def evaluate_command(
         predict,
         write_predictions,
     )
-    from mhch.training.data import split_part_for_run
+    from mhch.training.data import split_part_of_run
     from mhch.training.rundir import load_run
 
     try:
@@ -383,15 +383,7 @@ def evaluate_command(
         cut = loaded.threshold if threshold is None else threshold
         if not 0.0 <= cut <= 1.0:
             raise ValueError(f"--threshold must be in [0, 1], got {cut}")
-        dialogues = split_part_for_run(
-            loaded.config,
-            loaded.vocab,
-            split,
-            data,
-            data_dir,
-            trained_fingerprint=loaded.meta.get("data_fingerprint"),
-            trained_digest=loaded.meta.get("data_content_digest"),
-        )
+        dialogues = split_part_of_run(loaded, split, data, data_dir)
         preds = predict(loaded.model, dialogues, loaded.truncation)
         metrics: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
         metrics["degenerate"] = kind = degenerate(preds, cut)

@@ -199,7 +199,7 @@ def calibrate_run(
     the run's data file is now, if not at the path its config names (it must be the same data)."""
     from mhch.data.batching import beyond_limit
     from mhch.evaluation.evaluate import degenerate, predict
-    from mhch.training.data import split_part_for_run
+    from mhch.training.data import split_part_of_run
     from mhch.training.rundir import load_run
 
     run = load_run(Path(run_dir))
@@ -208,16 +208,8 @@ def calibrate_run(
             f"{run_dir}: its meta.json records no data fingerprint, so --data {data} cannot be checked "
             "against what it trained on; run from the directory it trained in instead"
         )
-    validation = split_part_for_run(
-        run.config,
-        run.vocab,
-        "validation",
-        data,
-        data_dir=data_dir,
-        trained_fingerprint=run.meta.get("data_fingerprint"),
-        trained_digest=run.meta.get("data_content_digest"),
-        same_data=data is not None,
-        relocate_option="--data",
+    validation = split_part_of_run(
+        run, "validation", data, data_dir, same_data=data is not None, relocate_option="--data"
     )
     labelled = [d for d in validation if d.has_labels]
     if not labelled:

@@ -225,6 +225,30 @@ def _same_file(a: str, b: str) -> bool:
     return pa.is_file() and pb.is_file() and pa.resolve() == pb.resolve()
 
 
+def split_part_of_run(
+    run: Any,
+    part: str = "test",
+    data: str | None = None,
+    data_dir: str | None = None,
+    *,
+    same_data: bool = False,
+    relocate_option: str | None = None,
+) -> list[Dialogue]:
+    """:func:`split_part_for_run` for a loaded run (``mhch.training.rundir.LoadedRun``), checked
+    against the data its meta.json records (fingerprint and content digest)."""
+    return split_part_for_run(
+        run.config,
+        run.vocab,
+        part,
+        data,
+        data_dir,
+        trained_fingerprint=run.meta.get("data_fingerprint"),
+        trained_digest=run.meta.get("data_content_digest"),
+        same_data=same_data,
+        relocate_option=relocate_option,
+    )
+
+
 def _is_relative_file(name: str) -> bool:
     path = Path(name)
     return path.suffix in (".json", ".jsonl") and not path.expanduser().is_absolute()
