@@ -86,6 +86,18 @@ def test_sweep_seeds_limit_the_sweep_and_follow_narrowing() -> None:
         parse_grid(text.replace("seeds = [4]\n", "seeds = [7]\n"), "t.toml")
 
 
+def test_a_sweep_value_equal_to_the_main_grids_names_the_same_run() -> None:
+    """values is a list of numbers: 8 of an integer parameter must stay the integer 8 (as 8.0 it
+    hashed to another setting and trained the same run twice)."""
+    text = GRID.split("[sweep]")[0] + '[sweep]\nmodel = "rssn"\nparam = "rnn_dim"\nvalues = [8, 4]\n'
+    runs = expand(parse_grid(text, "t.toml"), is_available=everything).runs
+    rssn = [r for r in runs if r.config.model == "rssn"]
+    assert {type(r.config.model_params["rnn_dim"]) for r in rssn} == {int}
+    assert len({r.name for r in rssn}) == 4  # rnn_dim 8 (main grid and sweep: one run) and 4, x 2 folds
+    floats = expand(parse_grid(GRID, "t.toml"), is_available=everything).runs  # eta_c stays a float
+    assert {type(r.config.model_params.get("eta_c", 0.01)) for r in floats if r.in_sweep} == {float}
+
+
 def test_model_overrides_apply_to_one_model_and_win_over_overrides() -> None:
     text = GRID + "\n[model_overrides.dami]\nbatch_size = 4\nmax_steps_per_epoch = 9\n"
     runs = expand(parse_grid(text, "t.toml"), is_available=everything).runs

@@ -495,3 +495,24 @@ def test_the_claims_table_says_which_of_the_papers_claims_hold(tmp_path: Path) -
     assert row.split(" | ")[7].startswith("no: -12.") and row.endswith("| no |")
     refused = CliRunner().invoke(app, ["summarise", str(tmp_path), "--claims"])
     assert refused.exit_code != 0 and "--reference" in refused.output
+
+
+def test_differences_without_variance_are_no_evidence(tmp_path: Path) -> None:
+    """Degenerate runs on both sides give the same metrics at every seed: t is infinite and scipy's
+    p is 0, which made the claims table say "yes". The p is undefined (n/a), and no claim holds."""
+    for seed in (0, 1, 2):
+        write_run(
+            tmp_path, "rssn-cem-backbone", "makeup2", seed, {"gt_1": 0.5, "gt_2": 0.5, "gt_3": 0.5, "ic": 1.0}
+        )
+        write_run(
+            tmp_path, "cem-rssn-full", "makeup2", seed, {"gt_1": 0.6, "gt_2": 0.6, "gt_3": 0.6, "ic": 0.0}
+        )
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--reference", "rssn-cem-backbone", "--claims"]
+    )
+    assert result.exit_code == 0, result.output
+    gt_row = next(line for line in result.output.splitlines() if " | gt_1 | " in line)
+    assert gt_row.split(" | ")[5:8] == ["+10.0", "n/a (3)", "n/a |"]
+    claim = next(line for line in result.output.splitlines() if "cem-rssn-full" in line and "(p " in line)
+    cells = claim.split(" | ")
+    assert cells[5].startswith("no: +10.0") and cells[6].startswith("no: -100.0") and claim.endswith("| no |")

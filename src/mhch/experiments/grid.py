@@ -316,6 +316,18 @@ def _model_param_defaults(model: str) -> dict[str, Any]:
         return {}
 
 
+def _as_param_type(model: str, param: str, value: Any, params: dict[str, Any]) -> Any:
+    """A sweep value as the model's config types it (TOML's 8 and the sweep's 8.0 are one integer
+    rnn_dim), so a value equal to the main grid's names the same run; as given where it does not
+    validate (the grid check reports that) or the model is unknown."""
+    try:
+        from mhch.catalog import get_spec
+
+        return getattr(get_spec(model).config_cls.model_validate(params | {param: value}), param)
+    except Exception:
+        return value
+
+
 def canonical_params(model: str, params: dict[str, Any]) -> dict[str, Any]:
     """Model params without the entries that equal the model's defaults, so that an explicit
     default (e.g. eta_c = 0.01 in a sweep) names the same run as an omitted one."""
@@ -493,7 +505,8 @@ def expand(
                 targets = []
             for data in targets:
                 for value in sweep.values:
-                    params = spec.params.get(sweep.model, {}) | {sweep.param: value}
+                    typed = _as_param_type(sweep.model, sweep.param, value, spec.params.get(sweep.model, {}))
+                    params = spec.params.get(sweep.model, {}) | {sweep.param: typed}
                     add(sweep.model, data, params, in_sweep=True, seeds=seeds)
     idle = [m for m in g.models if not any(run.config.model == m for run in runs)]
     if idle:  # [restrict] keeps them off every dataset left: say so rather than drop them silently

@@ -269,10 +269,22 @@ def _paired(
     a = [runs[k][metric] for k in shared]
     b = [ref[k][metric] for k in shared]
     diff = 100 * (statistics.mean(a) - statistics.mean(b)) if shared else float("nan")
+    # Differences without variance (degenerate runs on both sides, say) give t = inf and p = 0:
+    # undefined, not significant, as the report has it
+    constant = len({x - y for x, y in zip(a, b, strict=True)}) <= 1
     with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
         warnings.simplefilter("ignore", RuntimeWarning)
-        paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 else float("nan")
+        paired = stats.ttest_rel(a, b).pvalue if len(shared) > 1 and not constant else float("nan")
     return diff, float(paired), len(shared)
+
+
+def _welch(a: list[float], b: list[float]) -> float:
+    """Welch's two-sided p; undefined (NaN) where neither sample varies or one has a single run."""
+    if len(a) < 2 or len(b) < 2 or (len(set(a)) == 1 and len(set(b)) == 1):
+        return float("nan")
+    with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
 def _test_rows(
@@ -291,11 +303,7 @@ def _test_rows(
     for metric in metrics:
         diff, paired, _ = _paired(runs, ref, metric)
         b = [ref[k][metric] for k in shared]
-        with warnings.catch_warnings():  # nearly equal samples: scipy warns, the p printed says it
-            warnings.simplefilter("ignore", RuntimeWarning)
-            welch = stats.ttest_ind(
-                [m[metric] for m in runs.values()], [m[metric] for m in ref.values()], equal_var=False
-            ).pvalue
+        welch = _welch([m[metric] for m in runs.values()], [m[metric] for m in ref.values()])
         line = (
             f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
             f"{_p(paired)} ({len(shared)}) | {_p(welch)} |"
