@@ -334,3 +334,11 @@ def test_command_line_values_and_the_fallback_are_named_in_their_errors(tmp_path
     )
     with pytest.raises(GridError, match=r"f.toml: grid.fallback_dataset: unknown dataset 'synht'"):
         expand(typo, data_dir=str(tmp_path))  # clothes is missing under the empty data dir
+
+
+def test_a_table_for_a_model_the_grid_does_not_run_is_refused() -> None:
+    """[params.cem-rssn-u] written for cem-rssn-full was ignored without a word."""
+    for table in ("params", "model_overrides"):
+        key = "rnn_dim = 8" if table == "params" else "epochs = 3"
+        with pytest.raises(GridError, match=rf"\[{table}.cem-rssn-u\] names a model that grid.models"):
+            parse_grid(GRID + f"\n[{table}.cem-rssn-u]\n{key}\n", "t.toml")

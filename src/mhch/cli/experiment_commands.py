@@ -81,6 +81,7 @@ def reproduce(
     from mhch.experiments.executors import default_jobs, make_executor
     from mhch.experiments.grid import load_grid, load_profile
     from mhch.experiments.progress import parse_duration
+    from mhch.experiments.report import build_report
     from mhch.experiments.runner import BudgetGate, plan_grid, preflight, record_invocation
     from mhch.experiments.runner import reproduce as run_grid
     from mhch.training.rundir import code_version
@@ -115,12 +116,15 @@ def reproduce(
         runner = make_executor(executor, jobs=n_jobs, address=address)
         if gate is not None and calibrate:
             _err.print("calibrating: timing a few training steps per model setting for --time-budget ...")
-        result = run_grid(plan, out_dir, runner, console=_err, gate=gate, calibrate=calibrate)
-        if result.results:
+        result = run_grid(
+            plan, out_dir, runner, console=_err, gate=gate, calibrate=calibrate, with_report=False
+        )
+        if result.results:  # logged before the report, which an interrupt may cut short
             options = {"grid": None if grid is None else str(grid), "profile": None if grid else profile,
                        "data": data, "models": models, "folds": folds, "seeds": seeds, "jobs": n_jobs,
                        "executor": executor, "data_dir": data_dir, "time_budget": time_budget}  # fmt: skip
             record_invocation(out_dir, spec, result, options, started, code)
+        result.report = build_report(out_dir)
     except typer.Exit:
         raise
     except KeyboardInterrupt:

@@ -145,6 +145,16 @@ class GridSpec(_Strict):
         # a typo here would silently drop the sweep, or a model's runs.
         if self.sweep is not None and self.sweep.model not in self.grid.models:
             raise ValueError(f"sweep.model {self.sweep.model!r} is not among grid.models {self.grid.models}")
+        from mhch.catalog import model_names  # an unknown name is the expansion's error, said as such
+
+        known = set(model_names())
+        for table, models in (("params", self.params), ("model_overrides", self.model_overrides)):
+            idle = [m for m in models if m not in self.grid.models and m in known]
+            if idle:  # [params.cem-rssn-u] meant for cem-rssn-full would train a default-size model
+                raise ValueError(
+                    f"[{table}.{idle[0]}] names a model that grid.models {self.grid.models} does not run; "
+                    "add it there, or fix the table's name"
+                )
         if self.sweep is not None and self.sweep.datasets is not None:
             unlisted = [d for d in self.sweep.datasets if d not in self.grid.datasets]
             if unlisted:

@@ -587,7 +587,14 @@ def field_tests(
     batch-32 grid). A setting without a twin is left out; one whose twin or itself has too few
     runs gets a note."""
     if not any(field in config for config in configs.values()):
-        raise SummaryError(f"--against: no run here has a config field {field!r}")
+        in_params = any(field in (config.get("model_params") or {}) for config in configs.values())
+        hint = (
+            f": {field} is a model parameter, and --against takes the run config's own fields "
+            "(batch_size, lr, epochs, word_vectors, ...); a model parameter's values are the rows' params"
+            if in_params
+            else ""
+        )
+        raise SummaryError(f"--against: no run here has a config field {field!r}{hint}")
     against = f"the same setting with {field}={json.dumps(value)}"
     lines = _test_header(against)
     notes: dict[str, None] = {}
