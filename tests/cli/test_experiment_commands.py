@@ -3,6 +3,7 @@ itself is tested in tests/experiments)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -115,3 +116,27 @@ def test_a_time_budget_leaves_the_runs_that_would_end_past_it(tmp_path: Path) ->
     assert not list((tmp_path / "o" / "runs").glob("*/metrics.json"))
     bare = runner.invoke(app, [*args, "--time-budget", "90"])
     assert bare.exit_code == 2 and "--time-budget: '90' is not a duration" in bare.output
+
+
+def test_the_dry_run_says_what_is_left_of_runs_that_resume(tmp_path: Path) -> None:
+    """A partial run (epochs.jsonl, no metrics.json) is priced whole in the table; the line after
+    says how much of the work is left once it resumes from its last epoch."""
+    grid = tmp_path / "g.toml"
+    grid.write_text(
+        '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\nseeds = [0]\n[overrides]\nepochs = 4\n',
+        encoding="utf-8",
+    )
+    args = ["reproduce", "--grid", str(grid), "--out", str(tmp_path / "o"), "--dry-run", "--no-calibrate"]
+    fresh = CliRunner().invoke(app, args)
+    assert fresh.exit_code == 0 and "resume from their last epoch" not in fresh.output, fresh.output
+    from mhch.experiments.grid import load_grid
+    from mhch.experiments.runner import plan_grid
+
+    (planned,) = plan_grid(load_grid(grid), tmp_path / "o").runs
+    planned.run_dir.mkdir(parents=True)
+    (planned.run_dir / "epochs.jsonl").write_text(
+        "".join(json.dumps({"epoch": e, "seconds": 1.0, "steps": 1}) + "\n" for e in (1, 2, 3))
+    )
+    resumed = CliRunner().invoke(app, args)
+    assert resumed.exit_code == 0, resumed.output
+    assert "1 of them resume from their last epoch: about" in resumed.output

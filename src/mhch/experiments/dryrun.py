@@ -134,12 +134,29 @@ def dry_run(
         f"{format_duration(estimate.wall_seconds)} wall-clock on {jobs} worker(s)",
         highlight=False,
     )
+    _resumed_left(plan, estimate, jobs, out)
     out.print(f"estimate source: {estimate.source}", highlight=False)
     for note in estimate.notes:
         out.print(f"note: {escape(note)}", highlight=False)
     if time_budget is not None:
         _budget_forecast(plan, estimate, jobs, time_budget, out)
     return estimate
+
+
+def _resumed_left(plan: Plan, estimate: GridEstimate, jobs: int, out: Console) -> None:
+    """Where partial runs resume from their checkpoints, what is left of the work above."""
+    from mhch.experiments.runner import remaining_seconds
+
+    partial = sum(1 for p in plan.todo if p.status == "partial")
+    if not partial:
+        return
+    left = list(remaining_seconds(plan.todo, estimate).values())
+    wall = max(sum(left) / max(1, jobs), max(left))
+    out.print(
+        f"{partial} of them resume from their last epoch: about {format_duration(sum(left))} of work is "
+        f"left, {format_duration(wall)} wall-clock on {jobs} worker(s)",
+        highlight=False,
+    )
 
 
 def _budget_forecast(plan: Plan, estimate: GridEstimate, jobs: int, budget: float, out: Console) -> None:
