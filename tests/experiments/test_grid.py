@@ -179,9 +179,11 @@ def test_bad_grid_files_name_the_file_and_the_problem(text: str, message: str) -
 
 
 def test_unknown_models_and_bad_params_fail_before_running() -> None:
-    bad_model = parse_grid('[grid]\ndatasets = ["synth"]\nmodels = ["rsn"]', "t.toml")
-    with pytest.raises(GridError, match="unknown model 'rsn'"):
-        expand(bad_model, is_available=everything)
+    with pytest.raises(GridError, match=r"grid.models: unknown model 'rsn' \(did you mean 'rssn'\?\)"):
+        parse_grid('[grid]\ndatasets = ["synth"]\nmodels = ["rsn"]', "t.toml")
+    # a typo in grid.models is named as such, not as a sweep naming a model the grid lacks
+    with pytest.raises(GridError, match="grid.models: unknown model 'cem-rsn-full'"):
+        parse_grid(GRID.replace('"cem-rssn-full", "dami"]', '"cem-rsn-full", "dami"]'), "t.toml")
     bad_param = parse_grid(
         '[grid]\ndatasets = ["synth"]\nmodels = ["rssn"]\n[params.rssn]\nrnn = 3', "t.toml"
     )

@@ -143,11 +143,19 @@ class GridSpec(_Strict):
                 raise ValueError(f"sweep.seeds {stray} are not among grid.seeds {self.grid.seeds}")
         # Checked on the file as written (narrowing with --models/--data may drop them later):
         # a typo here would silently drop the sweep, or a model's runs.
-        if self.sweep is not None and self.sweep.model not in self.grid.models:
-            raise ValueError(f"sweep.model {self.sweep.model!r} is not among grid.models {self.grid.models}")
-        from mhch.catalog import model_names  # an unknown name is the expansion's error, said as such
+        from mhch.catalog import model_names
 
         known = set(model_names())
+        typo = next((m for m in self.grid.models if m not in known), None)
+        if typo is not None:  # said first: else the tables that name the right model look wrong
+            import difflib
+
+            close = difflib.get_close_matches(typo, sorted(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"grid.models: unknown model {typo!r}{hint}")
+        if self.sweep is not None and self.sweep.model not in self.grid.models:
+            raise ValueError(f"sweep.model {self.sweep.model!r} is not among grid.models {self.grid.models}")
+        # an unknown name in a table is the expansion's error, said as such
         for table, models in (("params", self.params), ("model_overrides", self.model_overrides)):
             idle = [m for m in models if m not in self.grid.models and m in known]
             if idle:  # [params.cem-rssn-u] meant for cem-rssn-full would train a default-size model
