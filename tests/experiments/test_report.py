@@ -356,3 +356,18 @@ def test_a_sweep_compares_eta_c_values_on_the_folds_they_share(tmp_path: Path) -
     write_run(tmp_path, "cem-rssn-full", "makeup2", 0, {"f1": 0.3}, params={"eta_c": 0.5})
     (sweep,) = sweep_groups(load_runs(tmp_path).records).values()
     assert {eta: [r.fold for r in g.runs] for eta, g in sweep.items()} == {0.01: [0], 0.5: [0]}
+
+
+def test_a_grid_rerun_at_other_epochs_pairs_each_cem_setting_with_its_own(tmp_path: Path) -> None:
+    """Without like-for-like runs, CEM is tested against the documented backbone; where that ran
+    in the same training settings as each CEM setting (the grid at 2 and then 3 epochs), only
+    those pairs are tested, not every CEM setting against every backbone setting."""
+    out = tmp_path / "out"
+    for epochs in (2, 3):
+        for seed in (0, 1):
+            write_run(out, "rssn", "makeup2", seed, {"f1": 0.4 + seed / 100}, epochs=epochs)
+            write_run(out, "cem-rssn-full", "makeup2", seed, {"f1": 0.5 + seed / 100}, epochs=epochs)
+    report = build_report(out).path.read_text(encoding="utf-8")
+    titles = {line for line in report.splitlines() if line.startswith("Two-sided t-tests, RSSN")}
+    assert len(titles) == 2, titles  # 2 epochs with 2, 3 with 3 (before: all 4 crossings)
+    assert all(len(set(re.findall(r"\[(\w{8})\]", t))) == 1 for t in titles), titles  # one setting a side

@@ -352,6 +352,9 @@ def backbone_comparisons(groups: Sequence[Group], cem_model: str) -> list[Backbo
                 if like_name
                 else None
             )
-            for base in documented:
+            # of its settings, those trained as this CEM setting was (a grid rerun at other epochs
+            # beside the first) when there are any: not every CEM setting against every one
+            same_training = [g for g in documented if g.training_fields == cem.training_fields]
+            for base in same_training or documented:
                 found.append(BackboneComparison(cem, base, False, [], note))
     return found
