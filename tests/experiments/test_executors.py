@@ -301,3 +301,15 @@ def test_a_duration_without_a_unit_or_length_is_refused(text: str) -> None:
 
     with pytest.raises(ValueError, match="duration"):
         parse_duration(text)
+
+
+def test_no_bar_frame_is_printed_where_the_console_is_not_a_terminal() -> None:
+    """Piped, a rich bar printed only its last frame, cut to 80 columns ("g… done 5/5 … remainin…")."""
+    import io
+
+    from rich.console import Console
+
+    piped = io.StringIO()
+    with GridProgress(total=1, skipped=0, jobs=1, console=Console(file=piped), plain_lines=False) as progress:
+        progress.on_update(RunEvent("started", _jobs(Path("/x"), [0])[0]))
+    assert piped.getvalue() == ""

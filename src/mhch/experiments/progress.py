@@ -175,7 +175,9 @@ class GridProgress:
             )
 
     def __enter__(self) -> GridProgress:
-        if self._console is not None:
+        # Not on a terminal, a bar only prints its last frame, cut to the console's width; the
+        # plain line per finished run says all of it
+        if self._console is not None and self._console.is_terminal:
             self._progress = Progress(
                 TextColumn("[bold]grid"),
                 BarColumn(),
