@@ -23,6 +23,21 @@ from mhch.training.trainer import train_run
 EPOCHS = 30  # enough epochs that the kill lands well before the end
 
 
+def _one_epoch_logreg(data: Path, out: Path) -> list[str]:
+    return [
+        "train",
+        "--model",
+        "logreg",
+        "--data",
+        str(data),
+        "--epochs",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+
+
 def _train_args(data: Path, out: Path, *extra: str) -> list[str]:
     return [
         "train", "--model", "logreg", "--data", str(data), "--epochs", str(EPOCHS), "--batch-size", "8",
@@ -266,18 +281,7 @@ def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Pat
     data.write_text("".join(json.dumps(r) + "\n" for r in records))
     run_dir = tmp_path / "run"
     runner = CliRunner()
-    args = [
-        "train",
-        "--model",
-        "logreg",
-        "--data",
-        str(data),
-        "--epochs",
-        "1",
-        "--out",
-        str(run_dir),
-        "--no-progress",
-    ]
+    args = _one_epoch_logreg(data, run_dir)
     trained = runner.invoke(app, args)
     assert trained.exit_code == 0, trained.output
     labels = json.loads((run_dir / "meta.json").read_text())["split_labels"]
@@ -358,21 +362,7 @@ def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
     data.write_bytes(tiny_jsonl.read_bytes())
     run_dir = tmp_path / "run"
     runner = CliRunner()
-    trained = runner.invoke(
-        app,
-        [
-            "train",
-            "--model",
-            "logreg",
-            "--data",
-            str(data),
-            "--epochs",
-            "1",
-            "--out",
-            str(run_dir),
-            "--no-progress",
-        ],
-    )
+    trained = runner.invoke(app, _one_epoch_logreg(data, run_dir))
     assert trained.exit_code == 0, trained.output
     meta = json.loads((run_dir / "meta.json").read_text())
     assert len(meta["data_content_digest"]) == 64
@@ -380,8 +370,8 @@ def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
     data.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode("utf-8"))
     again = runner.invoke(app, ["evaluate", str(run_dir), "--json"])
     assert again.exit_code == 0, again.output
-    retrain = ["train", "--model", "logreg", "--data", str(data), "--epochs", "1", "--out", str(run_dir)]
-    finished = runner.invoke(app, [*retrain, "--no-progress"])  # the finished run: its metrics, not a refusal
+    retrain = _one_epoch_logreg(data, run_dir)
+    finished = runner.invoke(app, retrain)  # the finished run: its metrics, not a refusal
     assert finished.exit_code == 0 and "was already complete" in finished.output, finished.output
     records = [json.loads(line) for line in text.splitlines()]
     labelled = next(u for r in records for u in r["utterances"] if u.get("label") == "normal")
@@ -389,7 +379,7 @@ def test_a_dialogue_file_saved_again_with_crlf_and_a_bom_is_still_the_runs_data(
     data.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
     changed = runner.invoke(app, ["evaluate", str(run_dir)])
     assert changed.exit_code == 2 and "the data changed since the run trained on it" in changed.output
-    refused = runner.invoke(app, [*retrain, "--no-progress"])
+    refused = runner.invoke(app, retrain)
     assert refused.exit_code == 2 and "changed since this run finished" in refused.output
 
 
