@@ -516,3 +516,23 @@ def test_differences_without_variance_are_no_evidence(tmp_path: Path) -> None:
     claim = next(line for line in result.output.splitlines() if "cem-rssn-full" in line and "(p " in line)
     cells = claim.split(" | ")
     assert cells[5].startswith("no: +10.0") and cells[6].startswith("no: -100.0") and claim.endswith("| no |")
+
+
+def test_a_reference_without_an_embedding_table_pairs_across_vectors_labels(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """logreg keeps its vectors option as its label ("dataset") while RSSN on Makeup2 is labelled
+    where its table started ("random"): logreg has no table, so RSSN is still tested against it.
+    DAMI has a table, so a DAMI reference on another label is not borrowed."""
+    for seed in (0, 1):
+        run = write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.5 + seed / 100})
+        meta = json.loads((run / "meta.json").read_text(encoding="utf-8"))
+        meta["word_vectors"] = {"source": "random"}
+        (run / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
+        write_run(tmp_path, "logreg", "makeup2", seed, {"f1": 0.4 + seed / 50})
+        write_run(tmp_path, "dami", "makeup2", seed, {"f1": 0.45})
+    lines = summarise.summary_lines([str(tmp_path)], reference="logreg")
+    f1 = [line for line in lines if line.startswith(f"| makeup2 | random | rssn | {FAKE} | f1 |")]
+    assert len(f1) == 1 and f1[0].split(" | ")[5] == "+9.5", lines  # 50.5 - 41.0, paired over 2
+    lines = summarise.summary_lines([str(tmp_path)], reference="dami")
+    assert not any(line.startswith(f"| makeup2 | random | rssn | {FAKE} | f1 |") for line in lines), lines

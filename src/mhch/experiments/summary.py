@@ -41,6 +41,7 @@ from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import TABLE1, TABLE3, model_label
 from mhch.experiments.records import is_cem
 from mhch.training.identity import digest, setting_fields
+from mhch.training.word_vectors import model_embedding_dim
 
 METRICS = ("f1", "macro_f1", "gt_1", "gt_2", "gt_3", "ic", "auc")
 HEADER = ("F1", "Mac.F1", "GT-I", "GT-II", "GT-III", "IC", "AUC")
@@ -159,7 +160,8 @@ def load(
     a field at its default has its value there)."""
     # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
     raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
-    config_of: dict[str, dict] = {}  # full setting -> a run's config
+    # (label key, full setting) -> a run's config: two models' settings can spell the same fields
+    config_of: dict[tuple[Key, str], dict] = {}
     for out in outs:
         for run in _run_dirs(out):
             if not (run / "metrics.json").exists():
@@ -178,7 +180,7 @@ def load(
             setting = setting_fields(config, ignore=())
             full = json.dumps(setting, sort_keys=True, default=str)
             _fields, runs = raw[key].setdefault(full, (setting, {}))
-            config_of.setdefault(full, config)
+            config_of.setdefault((key, full), config)
             at = (config["fold"], config["seed"])
             if at in runs and runs[at][1] != metrics:
                 raise SummaryError(
@@ -189,12 +191,12 @@ def load(
     groups: dict[Key, dict[tuple[int, int], dict]] = {}
     for key, settings in raw.items():
         for full, (setting, runs) in settings.items():
-            distinct = _distinct_key(key, setting, [f for f, _ in settings.values()], config_of[full])
+            distinct = _distinct_key(key, setting, [f for f, _ in settings.values()], config_of[key, full])
             groups[distinct] = {at: metrics for at, (_run, metrics) in runs.items()}
             if fields is not None:
                 fields[distinct] = setting
             if configs is not None:
-                configs[distinct] = config_of[full]
+                configs[distinct] = config_of[key, full]
     return groups
 
 
@@ -357,6 +359,14 @@ def reference_for(
     The only one is picked even where its training fields differ, with a note that says how."""
     data, vectors, model, params = key
     candidates = sorted(k for k in groups if k[:3] == (data, vectors, reference))
+    if not candidates and configs is not None:
+        # a reference without an embedding table (logreg) starts from no vectors, whatever its
+        # vectors label says, so it stands beside a row of any vectors label on the same data
+        candidates = sorted(
+            k
+            for k in groups
+            if k[0] == data and k[2] == reference and k in configs and _tableless(configs[k])
+        )
     if not candidates:
         return None, None
     if len(candidates) == 1:
@@ -387,6 +397,14 @@ def reference_for(
         f"settings there ({listed}) and {'several' if agree else 'none'} of them agree with it in "
         f"{', '.join(differing)}; summarise their folders apart"
     )
+
+
+def _tableless(config: dict) -> bool:
+    """Whether the run of ``config`` has no word-embedding table (so no word vectors to differ in)."""
+    try:
+        return model_embedding_dim(config["model"], config.get("model_params") or {}) is None
+    except KeyError:  # a model this version no longer registers: nothing known of its table
+        return False
 
 
 # Training fields that a row and its reference should share to be like for like (data and vectors
