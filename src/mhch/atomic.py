@@ -19,6 +19,17 @@ from typing import IO, Any
 TEMP_SUFFIX = ".tmp"
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)  # the only portable way to read it: set and restore, once, at import
+    os.umask(mask)
+    return mask
+
+
+# mkstemp makes 0600 files; a written file gets what open() would give it (0644 under umask 022),
+# or the mode of the file it replaces, so a run folder on a shared server stays readable.
+_NEW_FILE_MODE = 0o666 & ~_read_umask()
+
+
 def _fsync_path(path: Path) -> None:
     with open(path, "rb") as handle:
         os.fsync(handle.fileno())
@@ -33,6 +44,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
     os.close(fd)
     try:
+        os.chmod(tmp, path.stat().st_mode & 0o7777 if path.exists() else _NEW_FILE_MODE)
         yield Path(tmp)
         _fsync_path(Path(tmp))
         os.replace(tmp, path)

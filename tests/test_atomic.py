@@ -1,0 +1,25 @@
+"""mhch.atomic: a written file gets the mode a plain open() would give it (mkstemp's is 0600), or
+keeps the mode of the file it replaces."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import pytest
+
+from mhch import atomic
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX file modes")
+def test_new_files_follow_the_umask_and_replaced_files_keep_their_mode(tmp_path: Path) -> None:
+    mask = os.umask(0)
+    os.umask(mask)
+    new = tmp_path / "metrics.json"
+    atomic.write_json_atomic(new, {"f1": 0.5})
+    assert stat.S_IMODE(new.stat().st_mode) == 0o666 & ~mask
+    new.chmod(0o640)
+    atomic.write_json_atomic(new, {"f1": 0.6})
+    assert stat.S_IMODE(new.stat().st_mode) == 0o640
+    assert not list(tmp_path.glob(".*.tmp"))
