@@ -70,11 +70,58 @@ def test_predict_accepts_every_dialogue_form_and_stream_agrees(run_dir: Path) ->
 
 def test_bad_input_gets_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
     predictor = mhch.load(run_dir)
-    with pytest.raises(TypeError, match=r"dialogues\[0\]: expected a Dialogue or a dict"):
+    with pytest.raises(TypeError, match=r"dialogues\[0\]: got a str; .*json.loads\(line\)"):
         predictor.predict(["hello"])
+    with pytest.raises(TypeError, match=r"dialogues\[0\]: expected a Dialogue or a dict, got int"):
+        predictor.predict([3])
+    one = {"utterances": [{"role": "customer", "text": "hi"}]}
+    with pytest.raises(
+        TypeError, match=r"predict takes a list of dialogues, got one dialogue: pass \[dialogue\]"
+    ):
+        predictor.predict(one)
+    with pytest.raises(
+        ValueError, match=r"dialogues\[0\].*mhch"
+    ):  # a marker given is checked, not overwritten
+        predictor.predict([{**one, "mhch": 2}])
     with pytest.raises(ValueError, match=r"dialogues\[0\].*role"):
         predictor.predict([{"utterances": [{"role": "robot", "text": "hi"}]}])
     with pytest.raises(ValueError, match="threshold must be in"):
         mhch.load(run_dir, threshold=2.0)
     with pytest.raises(ValueError, match="no such run directory|not a run directory|does not exist"):
         mhch.load(tmp_path / "nope")
+
+
+def test_a_stream_takes_what_a_notebook_has_and_closes_once(tmp_path: Path) -> None:
+    """Token ids as numpy arrays, tuples or numpy integers score as the list would, in predict
+    and in a stream; a role in another case is read as a dialogue file reads it; a closed stream
+    refuses more utterances and a second close does nothing."""
+    import numpy as np
+
+    torch.set_num_threads(1)
+    run = mhch.train("logreg", "synth", tmp_path / "run", epochs=1, batch_size=8).run_dir
+    predictor = mhch.load(run)
+    ids = [3, 5, 7]
+    expected = predictor.predict([{"utterances": [{"role": "customer", "token_ids": ids}]}])[0][0]
+    for given in (np.array(ids), tuple(ids), [np.int64(t) for t in ids], torch.tensor(ids)):
+        row = predictor.predict([{"utterances": [{"role": "customer", "token_ids": given}]}])[0][0]
+        assert row["transfer_probability"] == expected["transfer_probability"], type(given)
+        live = predictor.stream()
+        decision = live.add("Customer", token_ids=given)
+        assert decision["transfer_probability"] == pytest.approx(expected["transfer_probability"], abs=1e-6)
+        live.close()
+        live.close()
+        with pytest.raises(RuntimeError, match="was closed"):
+            live.add("customer", token_ids=ids)
+    with pytest.raises(ValueError, match="token_ids must be a list of non-negative integers"):
+        predictor.predict([{"utterances": [{"role": "customer", "token_ids": np.array([1.5])}]}])
+    predictor.stream().close()  # a stream closed before its first utterance
+
+
+def test_text_options_are_checked_on_any_data(tmp_path: Path) -> None:
+    """A misspelt text option is refused whatever the data; a right one on token-id data, where it
+    would change only the run's name, is refused before anything is written."""
+    with pytest.raises(ValueError, match="invalid text options: languagez"):
+        mhch.train("logreg", "synth", tmp_path / "a", epochs=1, text={"languagez": "en"})
+    with pytest.raises(ValueError, match=r"prepare raw text, and dataset 'synth' has token ids"):
+        mhch.train("logreg", "synth", tmp_path / "b", epochs=1, text={"language": "en"})
+    assert not (tmp_path / "b").exists()

@@ -12,6 +12,7 @@ first use, so ``import mhch`` stays light.
 
 from __future__ import annotations
 
+import contextlib
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -33,6 +34,23 @@ __all__ = ["Predictor", "Stream", "TrainResult", "evaluate", "load", "metrics", 
 DialogueLike = Any
 
 
+def _token_list(value: Any) -> Any:
+    """Token ids as a notebook has them (a tuple, a numpy array or tensor, numpy integers) as the
+    list of ints the readers take; anything that is not a 1-D run of integers is left as it is,
+    for the reader's own error."""
+    if value is None or (isinstance(value, list) and all(type(t) is int for t in value)):
+        return value
+    import numpy as np
+
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError, RuntimeError):
+        return value
+    if array.ndim != 1 or (array.size and not np.issubdtype(array.dtype, np.integer)):
+        return value
+    return [int(t) for t in array]
+
+
 def _as_dialogue(value: DialogueLike, i: int) -> Dialogue:
     from mhch.data.readers.jsonl import FORMAT_KEY, FORMAT_VERSION, record_to_dialogue
     from mhch.data.readers.raw_json import raw_record_to_dialogue
@@ -41,11 +59,33 @@ def _as_dialogue(value: DialogueLike, i: int) -> Dialogue:
     where = f"dialogues[{i}]"
     if isinstance(value, Dialogue):
         return value
+    if isinstance(value, str):
+        raise TypeError(f"{where}: got a str; a JSON line is a dialogue once parsed: pass json.loads(line)")
     if not isinstance(value, Mapping):
         raise TypeError(f"{where}: expected a Dialogue or a dict, got {type(value).__name__}")
     if "session" in value:
         return raw_record_to_dialogue(dict(value), where, f"dialogue-{i}")
-    return record_to_dialogue({"id": f"dialogue-{i}", **value, FORMAT_KEY: FORMAT_VERSION}, where)
+    record = {"id": f"dialogue-{i}", FORMAT_KEY: FORMAT_VERSION, **value}  # a marker given is checked
+    utterances = record.get("utterances")
+    if isinstance(utterances, list):
+        record["utterances"] = [
+            {**u, "token_ids": _token_list(u["token_ids"])}
+            if isinstance(u, Mapping) and "token_ids" in u
+            else u
+            for u in utterances
+        ]
+    return record_to_dialogue(record, where)
+
+
+def _dialogue_list(dialogues: Any) -> list[Any]:
+    """``dialogues`` as a list, refusing the one-dialogue mistake (a dict, a Dialogue or a JSON
+    line where a list of them belongs) before it is iterated as keys or characters."""
+    from mhch.data.schema import Dialogue
+
+    if isinstance(dialogues, Mapping | Dialogue | str | bytes):
+        kind = "a str" if isinstance(dialogues, str | bytes) else "one dialogue"
+        raise TypeError(f"predict takes a list of dialogues, got {kind}: pass [dialogue]")
+    return list(dialogues)
 
 
 class Stream:
@@ -57,6 +97,7 @@ class Stream:
         self._predictor = predictor
         self.id = f"stream-{uuid.uuid4().hex}"
         self.decisions: list[dict[str, Any]] = []
+        self._closed = False
 
     def add(
         self,
@@ -65,19 +106,34 @@ class Stream:
         token_ids: Sequence[int] | None = None,
         features: Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """Score the next utterance (``role``: ``customer`` or ``agent``); returns its decision.
-        ``expected_index`` guards the history: a conversation the predictor dropped raises
-        instead of silently starting again."""
+        """Score the next utterance and return its decision. ``role``: ``customer`` or ``agent``
+        (any case, as in a dialogue file); ``token_ids`` (any 1-D integer sequence or array) for a
+        run trained on word ids, else ``text`` (where both are given, the ids are scored);
+        ``features``: the per-token features a run trained with them needs. A conversation holds
+        at most 1000 utterances (the service's guard, ConversationLimitError past it)."""
+        if self._closed:
+            raise RuntimeError(f"{self.id} was closed; start another with Predictor.stream()")
         decision = self._predictor.add_utterance(
-            self.id, role, text, token_ids, features, expected_index=len(self.decisions)
+            self.id,
+            role.lower() if isinstance(role, str) else role,
+            text,
+            _token_list(token_ids),
+            features,
+            expected_index=len(self.decisions),  # a conversation the predictor dropped raises
         )
         row = {"dialogue_id": self.id, "scored": True, **decision.to_dict(), "reason": None, "label": None}
         self.decisions.append(row)
         return row
 
     def close(self) -> None:
-        """Forget the conversation's state."""
-        self._predictor.delete(self.id)
+        """Forget the conversation's state (a second call does nothing)."""
+        if not self._closed:
+            self._closed = True
+            from mhch.serving.errors import UnknownConversationError
+
+            # no utterance yet, or already dropped: nothing held
+            with contextlib.suppress(UnknownConversationError):
+                self._predictor.delete(self.id)
 
 
 class Predictor:
@@ -101,7 +157,7 @@ class Predictor:
         count have ``"scored": False`` and a ``reason``."""
         from mhch.serving.batch import predict_dialogues, prediction_rows, prepare_dialogues, unscored_reason
 
-        given = [_as_dialogue(d, i) for i, d in enumerate(dialogues)]
+        given = [_as_dialogue(d, i) for i, d in enumerate(_dialogue_list(dialogues))]
         prepared = prepare_dialogues(self.run, given, "dialogues")
         model, truncation = self.run.model, self.run.model.truncation
         decisions = predict_dialogues(model, prepared, truncation, self.threshold, batch_size)

@@ -44,8 +44,8 @@ def unscored_reason(model: MHCHModel, truncation: Truncation) -> str | None:
     what = f"mode {mode!r}" if mode else type(model).__name__
     return (
         f"past utterance {limit}, the model's slot count: a model that is not causal ({what}) keeps the "
-        "original's cut (docs/design/general.md D1); train it with --param mode=causal to score every "
-        "utterance"
+        "original's cut (docs/design/general.md D1); train it with mode=causal (`--param mode=causal`, "
+        'model_params={"mode": "causal"} from Python) to score every utterance'
     )
 
 

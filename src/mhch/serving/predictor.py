@@ -235,7 +235,8 @@ class HandoffPredictor:
             raise NotServableError(
                 f"model {self.model_name!r}{mode} is not causal: its decision at utterance t uses "
                 "utterances after t, which do not exist yet in a live chat. Train it with "
-                "--param mode=causal (where the model has one) to serve it."
+                "mode=causal (where the model has one: `--param mode=causal`, or "
+                'model_params={"mode": "causal"} from Python) to serve it.'
             )
         if not is_streaming(self.model):
             raise NotServableError(

@@ -94,6 +94,10 @@ class RunConfig(BaseModel):
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        if self.text:  # checked here, not only where the data turns out to be raw text
+            from mhch.text.prepare import parse_text_options
+
+            parse_text_options(dict(self.text))
         if self.extra_train_labels is not None and self.extra_train is None:
             raise ValueError(f"extra_train_labels={self.extra_train_labels!r} needs extra_train (a dataset)")
         if self.word2vec_extra_text is not None and self.word_vectors == "dataset":

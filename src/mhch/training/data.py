@@ -6,6 +6,7 @@ built on the training part only; the vocabulary is returned so the run can save 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -188,6 +189,11 @@ def prepare_split(
 
         split, vocab = prepare_text_split(split, dict(text or {}))
         vocab_size = max(vocab_size, _vocab_length(vocab))
+    elif text:
+        raise ValueError(
+            f"text options {json.dumps(dict(text), sort_keys=True)} prepare raw text, and dataset "
+            f"{dataset.name!r} has token ids: they would change nothing but the run's name; leave them out"
+        )
 
     if not any(u.label is not None for d in split.train for u in d.utterances):
         raise ValueError(
