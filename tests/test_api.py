@@ -34,9 +34,13 @@ def test_metrics_are_the_evaluation_module() -> None:
 def test_evaluate_matches_the_stored_test_metrics(run_dir: Path) -> None:
     stored = json.loads((run_dir / "metrics.json").read_text())
     evaluated = mhch.evaluate(run_dir)
+    assert evaluated.pop("threshold") == json.loads((run_dir / "config.json").read_text())["threshold"]
     assert evaluated == {k: v for k, v in stored.items() if k in evaluated}
     assert "degenerate" in evaluated
-    assert mhch.evaluate(run_dir, threshold=1.0)["degenerate"] == "never_transfers"
+    at_one = mhch.evaluate(run_dir, threshold=1.0)
+    assert at_one["degenerate"] == "never_transfers" and at_one["threshold"] == 1.0
+    with pytest.raises(ValueError, match=r"threshold must be in \[0, 1\], got 5"):
+        mhch.evaluate(run_dir, threshold=5)
 
 
 def test_predict_accepts_every_dialogue_form_and_stream_agrees(run_dir: Path) -> None:
@@ -125,3 +129,24 @@ def test_text_options_are_checked_on_any_data(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"prepare raw text, and dataset 'synth' has token ids"):
         mhch.train("logreg", "synth", tmp_path / "b", epochs=1, text={"language": "en"})
     assert not (tmp_path / "b").exists()
+
+
+def test_train_gives_the_cli_warnings_and_leaves_the_callers_generators_alone(tmp_path: Path) -> None:
+    """A training part without a transferable utterance is warned of, as `mhch train` does; the
+    run's seeding does not change what the caller's random, numpy and torch draw next."""
+    import random
+
+    import numpy as np
+
+    records = [json.loads(line) for line in FIXTURE.read_text(encoding="utf-8").splitlines()]
+    for record in records:
+        for u in record["session"]:
+            u["label"] = 0
+    flat = tmp_path / "no_transfers.jsonl"
+    flat.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
+    random.seed(11), np.random.seed(11), torch.manual_seed(11)
+    expected = (random.random(), float(np.random.rand()), float(torch.rand(1)))
+    random.seed(11), np.random.seed(11), torch.manual_seed(11)
+    with pytest.warns(UserWarning, match="none of the training part's .* is transferable"):
+        mhch.train("logreg", flat, tmp_path / "run", epochs=1, n_folds=3, batch_size=4, text={"min_count": 1})
+    assert (random.random(), float(np.random.rand()), float(torch.rand(1))) == expected

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import uuid
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,20 +196,47 @@ class TrainResult:
 
 def train(model: str, data: str | Path, out: str | Path, **options: Any) -> TrainResult:
     """Train one run as ``mhch train`` does (resuming ``out`` when it holds the same run).
-    ``options`` are RunConfig fields: fold, seed, epochs, batch_size, lr, threshold,
-    model_params={...}, text={...}, handoff_class_weight, device, ..."""
+    ``options`` are the fields of :class:`mhch.training.RunConfig`: fold, seed, epochs,
+    batch_size, lr, threshold, model_params={...} (each model's own config class, listed by
+    ``mhch train --help``), text={...}, handoff_class_weight, device, ...
+
+    The run seeds Python's, numpy's and torch's global generators from ``seed``, and puts back
+    their earlier state when it returns. What ``mhch train`` warns of (no transfer to learn in the
+    training part, few in validation, degenerate predictions) comes as a ``UserWarning``."""
+    import random
+
+    import numpy as np
+    import torch
+
+    from mhch.data.label_checks import split_label_warnings
+    from mhch.evaluation.evaluate import degenerate_warning
     from mhch.training.config import RunConfig
+    from mhch.training.rundir import META, read_json
     from mhch.training.trainer import train_run
 
     config = RunConfig(model=model, data=str(data), **options)
-    return TrainResult(Path(out), train_run(config, Path(out), progress=False))
+    python_state, numpy_state = random.getstate(), np.random.get_state()
+    try:
+        with torch.random.fork_rng(devices=[]):  # the CPU generator; CUDA's are the run's own
+            result = TrainResult(Path(out), train_run(config, Path(out), progress=False))
+    finally:
+        random.setstate(python_state)
+        np.random.set_state(numpy_state)
+    meta = read_json(result.run_dir / META, "run metadata")
+    for message in split_label_warnings(meta.get("split_labels") or {}):
+        warnings.warn(message, UserWarning, stacklevel=2)
+    for key, where in (("degenerate", "the test split"), ("validation_degenerate", "the validation split")):
+        if result.metrics.get(key):
+            message = degenerate_warning(result.metrics[key], where, config.threshold, result.run_dir)
+            warnings.warn(message, UserWarning, stacklevel=2)
+    return result
 
 
 def evaluate(
     run_dir: str | Path,
     split: str = "test",
-    data: str | None = None,
-    data_dir: str | None = None,
+    data: str | Path | None = None,
+    data_dir: str | Path | None = None,
     threshold: float | None = None,
 ) -> dict[str, Any]:
     """All metrics of a run on a split of its data (or of ``data``), as ``mhch evaluate``,
@@ -219,8 +247,14 @@ def evaluate(
 
     run = load_run(Path(run_dir))
     cut = run.threshold if threshold is None else threshold
-    dialogues = split_part_of_run(run, split, data, data_dir)
+    if not 0.0 <= cut <= 1.0:
+        raise ValueError(f"threshold must be in [0, 1], got {cut}")
+    # ``data`` is other data, not checked against the run's (so not offered as the way to its own)
+    dialogues = split_part_of_run(
+        run, split, None if data is None else str(data), None if data_dir is None else str(data_dir)
+    )
     preds = predict(run.model, dialogues, run.truncation)
     result: dict[str, Any] = dict(metrics_from_predictions(preds, cut))
     result["degenerate"] = degenerate(preds, cut)
+    result["threshold"] = cut  # the run's (RUN/threshold.json, else its config's) unless given
     return result

@@ -127,6 +127,7 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tiny_jsonl: Path, tmp_pa
     result = runner.invoke(app, ["evaluate", str(run_dir), "--json", "--predictions", str(pred_file)])
     assert result.exit_code == 0, result.output
     evaluated = json.loads(result.stdout)
+    assert evaluated.pop("threshold") == 0.5  # the threshold the metrics are at
     assert evaluated == {k: v for k, v in resumed_metrics.items() if k in evaluated}
     rows = [json.loads(line) for line in pred_file.read_text().splitlines()]
     assert len(rows) == evaluated["n_utterances"]

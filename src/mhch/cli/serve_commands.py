@@ -14,8 +14,9 @@ from rich.console import Console
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
 
-from mhch.cli.output import FEW_TRANSFERS, fail, warn
+from mhch.cli.output import fail, warn
 from mhch.data.format_schema import LONG_TEXT_CHARS
+from mhch.data.label_checks import FEW_TRANSFERS
 
 commands = typer.Typer()
 

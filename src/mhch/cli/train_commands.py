@@ -13,7 +13,8 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
-from mhch.cli.output import EXIT_INTERRUPTED, fail, split_label_warnings, warn
+from mhch.cli.output import EXIT_INTERRUPTED, fail, warn
+from mhch.data.label_checks import split_label_warnings
 
 if TYPE_CHECKING:
     from mhch.training.config import RunConfig
@@ -406,6 +407,6 @@ def evaluate_command(
             soft_wrap=True,
         )
     if as_json:
-        typer.echo(json.dumps(metrics, indent=2))
+        typer.echo(json.dumps({**metrics, "threshold": cut}, indent=2))  # the one these metrics are at
     else:
         _out.print(metrics_table(metrics, f"{split} metrics — {run} (threshold {cut:g})"))
