@@ -27,8 +27,13 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_metrics_are_the_evaluation_module() -> None:
-    assert mhch.metrics is metrics_module
+    import mhch.metrics
+    from mhch.metrics import macro_f1
+
+    assert mhch.metrics is metrics_module and macro_f1 is metrics_module.macro_f1
     assert mhch.metrics.macro_f1([0, 1], [0, 1]) == 1.0
+    assert {"train", "load", "evaluate", "metrics"} <= set(dir(mhch))  # tab completion sees them
+    assert "np" not in metrics_module.__all__
 
 
 def test_evaluate_matches_the_stored_test_metrics(run_dir: Path) -> None:

@@ -23,6 +23,7 @@ LAYERS: dict[str, int] = {
     "experiments": 6,
     "cli": 7,
     "api": 7,  # the Python API: the library's entry points for a program, as cli is for a shell
+    "metrics": 7,  # mhch.metrics: the API's name for mhch.evaluation.metrics
 }
 
 # The package's __init__ is the API's front door: it may look up mhch.api (lazily, on first

@@ -24,3 +24,7 @@ def __getattr__(name: str) -> Any:
 
         return getattr(mhch.api, name)
     raise AttributeError(f"module 'mhch' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:  # the lazy API names too, for tab completion
+    return sorted({*globals(), *_API})

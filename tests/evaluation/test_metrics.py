@@ -308,3 +308,10 @@ def test_matches_sklearn_when_available():
     assert binary_scores(gold, pred)["f1"] == pytest.approx(metrics.f1_score(gold, pred))
     assert macro_f1(gold, pred) == pytest.approx(metrics.f1_score(gold, pred, average="macro"))
     assert auc(gold, scores) == pytest.approx(metrics.roc_auc_score(gold, scores))
+
+
+@pytest.mark.parametrize("score", [macro_f1, macro_f1_dami, per_class_f1, invalid_cost, binary_scores, auc])
+def test_empty_input_is_refused_not_scored_zero(score):
+    """As sklearn: a score of no predictions is an error, not 0 (or NaN for AUC)."""
+    with pytest.raises(ValueError, match="empty set of predictions"):
+        score([], [])

@@ -21,6 +21,26 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.stats import rankdata
 
+__all__ = [
+    "DAMI_EPS",
+    "GT_EPS",
+    "GT_LOGGED_LAMBDAS",
+    "GT_TOLERANCES",
+    "HANDOFF_CLASSES",
+    "THREE_CLASSES",
+    "auc",
+    "binary_scores",
+    "gt_key",
+    "gt_t",
+    "handoff_metrics",
+    "invalid_cost",
+    "macro_f1",
+    "macro_f1_dami",
+    "per_class_f1",
+    "satisfaction_metrics",
+    "sentiment_metrics",
+]
+
 DAMI_EPS = 1e-10  # utility.py's guard in P, R and F denominators
 GT_EPS = 1e-7  # utility.py's guard on the tolerance T
 GT_TOLERANCES = (1, 2, 3)  # GT-I, GT-II, GT-III
@@ -61,6 +81,8 @@ def _pair(
     p = _as_labels(y_pred, "y_pred", classes)
     if t.shape != p.shape:
         raise ValueError(f"y_true has {t.size} entries but y_pred has {p.size}")
+    if t.size == 0:  # as sklearn: a score of nothing is no score, not 0
+        raise ValueError("cannot score an empty set of predictions")
     return t, p
 
 
@@ -108,9 +130,9 @@ def macro_f1(
     y_pred: Sequence[int] | np.ndarray,
     classes: Sequence[int] = HANDOFF_CLASSES,
 ) -> float:
-    """sklearn ``f1_score(average='macro', labels=classes)``: the mean of per-class F1.
-
-    The classes are fixed, so a class absent from both gold and prediction counts as F1 0."""
+    """sklearn ``f1_score(average='macro', labels=classes, zero_division=0)``: the mean of
+    per-class F1. The classes are fixed, so a class absent from both gold and prediction counts
+    as F1 0. Empty input raises ValueError, as sklearn does."""
     return float(np.mean(per_class_f1(y_true, y_pred, classes)))
 
 
@@ -138,11 +160,14 @@ def invalid_cost(y_true: Sequence[int] | np.ndarray, y_pred: Sequence[int] | np.
 
 def auc(y_true: Sequence[int] | np.ndarray, scores: Sequence[float] | np.ndarray) -> float:
     """ROC AUC by the Mann-Whitney rank formula; tied scores share their mean rank (count
-    one half). NaN when only one class is present."""
+    one half). NaN when only one class is present (metrics.json then holds ``NaN``, which
+    Python's json reads but strict JSON parsers refuse)."""
     t = _as_labels(y_true, "y_true", HANDOFF_CLASSES)
     s = np.asarray(scores, dtype=np.float64)
     if s.shape != t.shape:
         raise ValueError(f"y_true has {t.size} entries but scores has shape {s.shape}")
+    if t.size == 0:
+        raise ValueError("cannot score an empty set of predictions")
     if not np.all(np.isfinite(s)):
         raise ValueError("scores must be finite numbers (found NaN or inf)")
     n_pos = int(np.sum(t == 1))
@@ -225,9 +250,9 @@ class _TransferPairs:
 
 
 def gt_t(
-    labels_per_dialogue: Sequence[Sequence[int]],
-    preds_per_dialogue: Sequence[Sequence[int]],
-    t: int,
+    labels_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+    preds_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+    t: float,
     lam: float = 0.0,
 ) -> float:
     """GT-T (docs/design/dami.md §4): per dialogue, 1 if neither gold nor prediction has a transfer, 0 if
@@ -247,7 +272,8 @@ def gt_key(t: int, lam: float = 0.0) -> str:
 
 
 def _flatten_probs(
-    labels_per_dialogue: Sequence[Sequence[int]], probs_per_dialogue: Sequence[Sequence[float]]
+    labels_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+    probs_per_dialogue: Sequence[Sequence[float] | np.ndarray],
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     if len(labels_per_dialogue) != len(probs_per_dialogue):
         raise ValueError(
@@ -271,8 +297,8 @@ def _flatten_probs(
 
 
 def handoff_metrics(
-    labels_per_dialogue: Sequence[Sequence[int]],
-    probs_per_dialogue: Sequence[Sequence[float]],
+    labels_per_dialogue: Sequence[Sequence[int] | np.ndarray],
+    probs_per_dialogue: Sequence[Sequence[float] | np.ndarray],
     threshold: float = 0.5,
 ) -> dict[str, float]:
     """All handoff metrics from gold labels and p(transferable), both per dialogue (already
