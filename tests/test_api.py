@@ -155,3 +155,12 @@ def test_train_gives_the_cli_warnings_and_leaves_the_callers_generators_alone(tm
     with pytest.warns(UserWarning, match="none of the training part's .* is transferable"):
         mhch.train("logreg", flat, tmp_path / "run", epochs=1, n_folds=3, batch_size=4, text={"min_count": 1})
     assert (random.random(), float(np.random.rand()), float(torch.rand(1))) == expected
+
+
+def test_a_device_this_machine_lacks_is_refused_before_the_run_directory(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"device 'gpu0' is not a torch device"):
+        mhch.train("logreg", "synth", tmp_path / "a", epochs=1, device="gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device 'cuda': no CUDA device is available here"):
+            mhch.train("logreg", "synth", tmp_path / "a", epochs=1, device="cuda")
+    assert not (tmp_path / "a").exists()

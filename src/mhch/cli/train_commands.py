@@ -75,27 +75,6 @@ def parse_params(items: list[str] | None, option: str = "--param") -> dict[str, 
     return params
 
 
-def check_device(name: str) -> None:
-    """Refuse a --device torch cannot parse or this machine does not have, before any work
-    (torch would raise deep inside the first .to(device))."""
-    import torch
-
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"--device {name!r} is not a torch device (e.g. cpu, cuda, cuda:1, mps)") from None
-    if device.type == "meta":
-        raise ValueError("--device meta holds no data; train on cpu or an accelerator")
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise ValueError(f"--device {name!r}: no CUDA device is available here")
-        if device.index is not None and device.index >= count:
-            raise ValueError(f"--device {name!r}: only {count} CUDA device(s) here (cuda:0..{count - 1})")
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"--device {name!r}: MPS is not available here")
-
-
 def check_out_file(path: Path, option: str) -> None:
     """An output file option must not name a directory (the atomic rename would fail with a
     message about its temp file)."""
@@ -278,6 +257,7 @@ def train(
 ) -> None:
     """Train one model on one split; rerunning the same command resumes an interrupted run."""
     from mhch.training.config import RunConfig
+    from mhch.training.device import check_device
     from mhch.training.trainer import train_run
 
     try:

@@ -52,6 +52,7 @@ from mhch.training.checkpoint import (
 from mhch.training.config import RunConfig
 from mhch.training.dami_shuffle import dami_misaligned_epoch
 from mhch.training.data import PreparedData, data_info_to_dict, matches_trained_data, prepare_data
+from mhch.training.device import check_device
 from mhch.training.pretraining import mlm_corpus, pretrain_masked_lm, pretraining_meta
 from mhch.training.rundir import (
     BEST_WEIGHTS,
@@ -755,6 +756,7 @@ def train_run(
     a caller can say where it is without naming a directory that a bad input then never makes."""
     run_dir = Path(run_dir)
     config = config.resolved()
+    check_device(config.device)  # before the run directory exists
     created = _topmost_missing(run_dir)
     with run_lock(run_dir):
         try:
