@@ -164,3 +164,11 @@ def test_a_device_this_machine_lacks_is_refused_before_the_run_directory(tmp_pat
         with pytest.raises(ValueError, match=r"device 'cuda': no CUDA device is available here"):
             mhch.train("logreg", "synth", tmp_path / "a", epochs=1, device="cuda")
     assert not (tmp_path / "a").exists()
+
+
+def test_a_folder_of_other_files_is_refused_as_a_run_directory(tmp_path: Path) -> None:
+    """out="." in a project would scatter config.json, metrics.json, ... among its files."""
+    (tmp_path / "notes.txt").write_text("mine", encoding="utf-8")
+    with pytest.raises(ValueError, match=r"holds files that are no run's \(notes.txt\) and no config.json"):
+        mhch.train("logreg", "synth", tmp_path, epochs=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -62,7 +62,10 @@ from mhch.training.rundir import (
     LOCK,
     META,
     METRICS,
+    THRESHOLD,
     VOCAB,
+    WORD_VECTORS,
+    WORD_VECTORS_RECORD,
     RunDirError,
     code_version,
     environment,
@@ -757,6 +760,7 @@ def train_run(
     run_dir = Path(run_dir)
     config = config.resolved()
     check_device(config.device)  # before the run directory exists
+    _check_out_folder(run_dir)
     created = _topmost_missing(run_dir)
     with run_lock(run_dir):
         try:
@@ -780,6 +784,36 @@ def train_run(
             if created is not None:
                 _remove_if_empty(run_dir, created)  # still holding the lock: nobody else is in it
             raise
+
+
+_RUN_FILES = {
+    CONFIG,
+    META,
+    EPOCHS,
+    CHECKPOINT,
+    BEST_WEIGHTS,
+    METRICS,
+    VOCAB,
+    THRESHOLD,
+    WORD_VECTORS,
+    WORD_VECTORS_RECORD,
+}
+
+
+def _check_out_folder(run_dir: Path) -> None:
+    """A run trains into a new or empty folder, or into a run directory (its own, or one the
+    checks after this refuse by name): not into a folder of other files only (``out="."`` in a
+    project), where its files would scatter among them."""
+    if not run_dir.is_dir():  # a file there: run_lock says so
+        return
+    names = {p.name for p in run_dir.iterdir() if not p.name.startswith(".")}
+    if names and not names & _RUN_FILES:
+        foreign = sorted(names)
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise RunDirError(
+            f"{run_dir} holds files that are no run's ({shown}) and no {CONFIG}: train into a new or empty "
+            "folder (--out)"
+        )
 
 
 def _topmost_missing(run_dir: Path) -> Path | None:
