@@ -162,6 +162,7 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str]]]:
             (["--seeds", "a,b", "--dry-run"], "--seeds takes integers"),
         ],
         "report": [([str(root / "nope")], "no runs/ directory")],
+        "models": [(["dmai"], "unknown model 'dmai'; did you mean 'dami'?")],
         "records": [
             ([str(root / "nope"), str(root / "r")], "nope has no runs/ folder"),
             ([str(root), str(root / "r"), "--grid", str(root / "none.toml")], "cannot read grid file"),

@@ -16,6 +16,7 @@ from mhch.cli import (
     data_commands,
     embeddings_commands,
     experiment_commands,
+    models_command,
     serve_commands,
     synth_command,
     train_commands,
@@ -35,7 +36,7 @@ embeddings_app = typer.Typer(
 app.add_typer(embeddings_app, name="embeddings")
 
 # Registration order is the order `mhch --help` lists the commands in.
-for _module in (train_commands, experiment_commands, serve_commands):
+for _module in (train_commands, experiment_commands, serve_commands, models_command):
     app.registered_commands.extend(_module.commands.registered_commands)
 for _module in (data_commands, synth_command):
     data_app.registered_commands.extend(_module.data_commands.registered_commands)
