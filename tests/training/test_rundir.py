@@ -4,6 +4,7 @@ evaluate, predict and serve through load_run), the writer lock, and stale temp f
 from __future__ import annotations
 
 import json
+import re
 import resource
 import shutil
 import subprocess
@@ -239,3 +240,14 @@ def test_stale_temp_files_are_removed_by_the_next_run(tiny_jsonl: Path, tmp_path
     train_run(_token_config(tiny_jsonl), run_dir, progress=False)
     assert not any(path.exists() for path in stale)
     assert list(run_dir.glob(".*.tmp")) == []
+
+
+def test_a_dialogue_file_named_another_way_is_refused_with_the_way_the_run_named_it(
+    tiny_jsonl: Path, tmp_path: Path
+) -> None:
+    run_dir = tmp_path / "run"
+    train_run(_token_config(tiny_jsonl), run_dir, progress=False)
+    other = tmp_path / "copy.jsonl"
+    shutil.copy(tiny_jsonl, other)
+    with pytest.raises(RunConfigMismatch, match=rf"give it as the run did, '{re.escape(str(tiny_jsonl))}'"):
+        train_run(_token_config(other), run_dir, progress=False)

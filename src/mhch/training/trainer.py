@@ -144,9 +144,17 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
         for k in keys
         if not isinstance(saved, dict) or saved.get(k) != wanted.get(k)
     ]
+    hint = ""
+    if isinstance(saved, dict) and [k for k in keys if saved.get(k) != wanted.get(k)] == ["data"]:
+        was, now = str(saved.get("data")), str(wanted.get("data"))
+        if Path(was).suffix in (".json", ".jsonl") and Path(now).suffix in (".json", ".jsonl"):
+            hint = (
+                f" (if {now} is the same file, give it as the run did, {was!r}, from the directory it "
+                "trained in)"
+            )
     raise RunConfigMismatch(
         f"{run_dir} holds a run with a different config ({'; '.join(diffs)}); "
-        "refusing to resume it: choose another --out directory or delete this one"
+        f"refusing to resume it: choose another --out directory or delete this one{hint}"
     )
 
 
