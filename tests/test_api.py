@@ -152,8 +152,13 @@ def test_train_gives_the_cli_warnings_and_leaves_the_callers_generators_alone(tm
     random.seed(11), np.random.seed(11), torch.manual_seed(11)
     expected = (random.random(), float(np.random.rand()), float(torch.rand(1)))
     random.seed(11), np.random.seed(11), torch.manual_seed(11)
-    with pytest.warns(UserWarning, match="none of the training part's .* is transferable"):
+    with pytest.warns(UserWarning) as caught:
         mhch.train("logreg", flat, tmp_path / "run", epochs=1, n_folds=3, batch_size=4, text={"min_count": 1})
+    messages = [str(w.message) for w in caught]
+    assert any("none of the training part's" in m and "is transferable" in m for m in messages), messages
+    # the fix `mhch train` gives: no threshold can be chosen on a validation part without transfers
+    degenerate = [m for m in messages if "degenerate predictions" in m]
+    assert degenerate and all("no transferable utterance to choose a threshold on" in m for m in degenerate)
     assert (random.random(), float(np.random.rand()), float(torch.rand(1))) == expected
 
 

@@ -22,4 +22,17 @@ def test_new_files_follow_the_umask_and_replaced_files_keep_their_mode(tmp_path:
     new.chmod(0o640)
     atomic.write_json_atomic(new, {"f1": 0.6})
     assert stat.S_IMODE(new.stat().st_mode) == 0o640
+    new.chmod(0o444)  # read-only records (unpacked so) are still replaced, and stay read-only
+    atomic.write_json_atomic(new, {"f1": 0.7})
+    assert stat.S_IMODE(new.stat().st_mode) == 0o444 and "0.7" in new.read_text(encoding="utf-8")
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX file modes")
+def test_the_umask_is_read_at_each_write(tmp_path: Path) -> None:
+    old = os.umask(0o077)
+    try:
+        atomic.write_text_atomic(tmp_path / "private.txt", "x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "private.txt").stat().st_mode) == 0o600

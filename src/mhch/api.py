@@ -109,7 +109,8 @@ class Stream:
     ) -> dict[str, Any]:
         """Score the next utterance and return its decision. ``role``: ``customer`` or ``agent``
         (any case, as in a dialogue file); ``token_ids`` (any 1-D integer sequence or array) for a
-        run trained on word ids, else ``text`` (where both are given, the ids are scored);
+        run trained on word ids (where ``text`` is given too, the ids are scored), ``text`` alone
+        for a raw-text run;
         ``features``: the per-token features a run trained with them needs. A conversation holds
         at most 1000 utterances (the service's guard, ConversationLimitError past it)."""
         if self._closed:
@@ -129,12 +130,12 @@ class Stream:
     def close(self) -> None:
         """Forget the conversation's state (a second call does nothing)."""
         if not self._closed:
-            self._closed = True
             from mhch.serving.errors import UnknownConversationError
 
             # no utterance yet, or already dropped: nothing held
             with contextlib.suppress(UnknownConversationError):
                 self._predictor.delete(self.id)
+            self._closed = True
 
 
 class Predictor:
@@ -200,35 +201,33 @@ def train(model: str, data: str | Path, out: str | Path, **options: Any) -> Trai
     batch_size, lr, threshold, model_params={...} (each model's own config class, listed by
     ``mhch train --help``), text={...}, handoff_class_weight, device, ...
 
-    The run seeds Python's, numpy's and torch's global generators from ``seed``, and puts back
-    their earlier state when it returns. What ``mhch train`` warns of (no transfer to learn in the
-    training part, few in validation, degenerate predictions) comes as a ``UserWarning``."""
+    The run seeds Python's, numpy's and torch's global generators (CPU and CUDA) from ``seed``,
+    and puts back their earlier state when it returns. What ``mhch train`` warns of (no transfer
+    to learn in the training part, few in validation, degenerate predictions, a mixed-language
+    corpus) comes as a ``UserWarning``."""
     import random
 
     import numpy as np
     import torch
 
-    from mhch.data.label_checks import split_label_warnings
-    from mhch.evaluation.evaluate import degenerate_warning
     from mhch.training.config import RunConfig
+    from mhch.training.run_notes import run_warnings
     from mhch.training.rundir import META, read_json
     from mhch.training.trainer import train_run
 
     config = RunConfig(model=model, data=str(data), **options)
     python_state, numpy_state = random.getstate(), np.random.get_state()
     try:
-        with torch.random.fork_rng(devices=[]):  # the CPU generator; CUDA's are the run's own
+        # the run seeds every CUDA device's generator too (torch.manual_seed)
+        cuda = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=cuda):
             result = TrainResult(Path(out), train_run(config, Path(out), progress=False))
     finally:
         random.setstate(python_state)
         np.random.set_state(numpy_state)
     meta = read_json(result.run_dir / META, "run metadata")
-    for message in split_label_warnings(meta.get("split_labels") or {}):
+    for message in run_warnings(meta, result.metrics, config.text, config.threshold, result.run_dir):
         warnings.warn(message, UserWarning, stacklevel=2)
-    for key, where in (("degenerate", "the test split"), ("validation_degenerate", "the validation split")):
-        if result.metrics.get(key):
-            message = degenerate_warning(result.metrics[key], where, config.threshold, result.run_dir)
-            warnings.warn(message, UserWarning, stacklevel=2)
     return result
 
 

@@ -19,15 +19,24 @@ from typing import IO, Any
 TEMP_SUFFIX = ".tmp"
 
 
-def _read_umask() -> int:
-    mask = os.umask(0)  # the only portable way to read it: set and restore, once, at import
+def _umask() -> int:
+    """The process's umask now: from /proc on Linux (no change to the process), else by setting
+    and restoring it (a brief window another thread could see)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0)
     os.umask(mask)
     return mask
 
 
-# mkstemp makes 0600 files; a written file gets what open() would give it (0644 under umask 022),
-# or the mode of the file it replaces, so a run folder on a shared server stays readable.
-_NEW_FILE_MODE = 0o666 & ~_read_umask()
+def _final_mode(path: Path) -> int:
+    """mkstemp makes 0600 files; a written file gets what open() would give it (0644 under umask
+    022), or the mode of the file it replaces, so a run folder on a shared server stays readable."""
+    return path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_umask()
 
 
 def _fsync_path(path: Path) -> None:
@@ -44,9 +53,9 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
     os.close(fd)
     try:
-        os.chmod(tmp, path.stat().st_mode & 0o7777 if path.exists() else _NEW_FILE_MODE)
         yield Path(tmp)
         _fsync_path(Path(tmp))
+        os.chmod(tmp, _final_mode(path))  # after writing: a read-only mode must not stop the writer
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

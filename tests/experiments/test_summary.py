@@ -534,5 +534,6 @@ def test_a_reference_without_an_embedding_table_pairs_across_vectors_labels(
     lines = summarise.summary_lines([str(tmp_path)], reference="logreg")
     f1 = [line for line in lines if line.startswith(f"| makeup2 | random | rssn | {FAKE} | f1 |")]
     assert len(f1) == 1 and f1[0].split(" | ")[5] == "+9.5", lines  # 50.5 - 41.0, paired over 2
+    assert any("tested against logreg on makeup2 / dataset, which has no embedding table" in x for x in lines)
     lines = summarise.summary_lines([str(tmp_path)], reference="dami")
     assert not any(line.startswith(f"| makeup2 | random | rssn | {FAKE} | f1 |") for line in lines), lines

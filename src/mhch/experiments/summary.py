@@ -370,7 +370,13 @@ def reference_for(
     if not candidates:
         return None, None
     if len(candidates) == 1:
-        return candidates[0], _unlike_note(key, candidates[0], fields, configs)
+        note = _unlike_note(key, candidates[0], fields, configs)
+        if note is None and candidates[0][1] != vectors:
+            note = (
+                f"note: {model} ({params}) on {data} / {vectors} is tested against {reference} on "
+                f"{data} / {candidates[0][1]}, which has no embedding table to start from vectors"
+            )
+        return candidates[0], note
     listed = "; ".join(c[3] for c in candidates)
     if fields is None or configs is None:
         return None, (
@@ -400,11 +406,15 @@ def reference_for(
 
 
 def _tableless(config: dict) -> bool:
-    """Whether the run of ``config`` has no word-embedding table (so no word vectors to differ in)."""
+    """Whether the run of ``config`` has no word-embedding table (so no word vectors to differ in).
+    Unknown (False) for a model this version no longer registers or whose params no longer
+    validate, which model_embedding_dim would also answer with None."""
     try:
-        return model_embedding_dim(config["model"], config.get("model_params") or {}) is None
-    except KeyError:  # a model this version no longer registers: nothing known of its table
+        spec = get_spec(config["model"])
+        spec.config_cls.model_validate(config.get("model_params") or {})
+    except (KeyError, ValueError):
         return False
+    return model_embedding_dim(config["model"], config.get("model_params") or {}) is None
 
 
 # Training fields that a row and its reference should share to be like for like (data and vectors

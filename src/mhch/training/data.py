@@ -192,7 +192,7 @@ def prepare_split(
     elif text:
         raise ValueError(
             f"text options {json.dumps(dict(text), sort_keys=True)} prepare raw text, and dataset "
-            f"{dataset.name!r} has token ids: they would change nothing but the run's name; leave them out"
+            f"{dataset.name!r} has token ids: they would change nothing; leave them out"
         )
 
     if not any(u.label is not None for d in split.train for u in d.utterances):
