@@ -124,6 +124,13 @@ def test_a_stream_takes_what_a_notebook_has_and_closes_once(tmp_path: Path) -> N
     with pytest.raises(ValueError, match="token_ids must be a list of non-negative integers"):
         predictor.predict([{"utterances": [{"role": "customer", "token_ids": np.array([1.5])}]}])
     predictor.stream().close()  # a stream closed before its first utterance
+    text_only = [
+        {"id": "a", "utterances": [{"role": "customer", "token_ids": ids}, {"role": "agent", "text": "hi"}]}
+    ]
+    with pytest.raises(
+        ValueError, match=r"1 utterance\(s\) without token ids, the first dialogue 0 \('a'\) utterance 1"
+    ):
+        predictor.predict(text_only)
 
 
 def test_text_options_are_checked_on_any_data(tmp_path: Path) -> None:

@@ -198,10 +198,15 @@ def prepare_dialogues(run: LoadedRun, dialogues: Sequence[Dialogue], source: str
         # what the live path computes: the trained features the model reads, no sentiment label
         reads = UtteranceChecker(run.vocab, run.data_info, run.model.input_features()).required
         return list(apply_text(dialogues, run.vocab, features=reads, sentiment_labels=False))
-    if any(u.token_ids is None for d in dialogues for u in d.utterances):
+    missing = [
+        (i, d, j) for i, d in enumerate(dialogues) for j, u in enumerate(d.utterances) if u.token_ids is None
+    ]
+    if missing:
+        i, dialogue, j = missing[0]
         raise ValueError(
-            f"{source}: has utterances without token ids, but run {run.config.model!r} was trained on "
-            "token ids (no vocabulary to tokenise text with)"
+            f"{source}: {len(missing)} utterance(s) without token ids, the first dialogue {i} "
+            f"({dialogue.id!r}) utterance {j}, but run {run.config.model!r} was trained on token ids (no "
+            "vocabulary to tokenise text with)"
         )
     return list(dialogues)
 
