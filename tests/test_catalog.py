@@ -61,3 +61,16 @@ def test_the_models_layer_does_not_import_cem() -> None:
     cem_import = re.compile(r"^\s*(from|import)\s+mhch\.cem|[\"']mhch\.cem|importlib", re.MULTILINE)
     for source in MODELS_DIR.rglob("*.py"):  # no import statement, lazy or by string (baselines/ too)
         assert not cem_import.search(source.read_text()), source.name
+
+
+def test_an_unknown_model_name_is_a_key_and_value_error_naming_the_closest() -> None:
+    """Lookups catch KeyError, argument checks ValueError: the one error is both, and its text
+    is the message itself (a plain KeyError's would be quoted)."""
+    import pytest
+
+    from mhch.catalog import get_spec
+
+    with pytest.raises(ValueError) as caught:
+        get_spec("logregg")
+    assert isinstance(caught.value, KeyError)
+    assert str(caught.value).startswith("unknown model 'logregg'; did you mean 'logreg'? (known models: ")

@@ -92,15 +92,14 @@ def models_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """The models `--model` can name, or one model's `--param` keys (types, defaults, bounds)."""
-    from mhch.catalog import model_names
+    from mhch.catalog import get_spec, model_names
 
     names = model_names()
-    if name is not None and name not in names:
-        import difflib
-
-        close = difflib.get_close_matches(name, names, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise fail(f"unknown model {name!r}{hint} (known: {', '.join(names)})")
+    if name is not None:
+        try:
+            get_spec(name)
+        except KeyError as err:  # it names the closest model
+            raise fail(str(err)) from None
     if name is None:
         summaries = [model_summary(n) for n in names]
         if as_json:

@@ -109,13 +109,24 @@ def register(spec: ModelSpec) -> ModelSpec:
     return spec
 
 
+class UnknownModelError(KeyError, ValueError):
+    """A model name nothing registered: a KeyError for lookups, a ValueError for a bad argument."""
+
+    def __str__(self) -> str:  # KeyError's str() would quote the whole message
+        return str(self.args[0]) if self.args else ""
+
+
 def get_spec(name: str) -> ModelSpec:
     """The spec registered under ``name`` (by a family module already imported)."""
     try:
         return _REGISTRY[name]
     except KeyError:
+        import difflib
+
         known = ", ".join(sorted(_REGISTRY)) or "(none)"
-        raise KeyError(f"unknown model {name!r}; known models: {known}") from None
+        close = difflib.get_close_matches(str(name), list(_REGISTRY), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise UnknownModelError(f"unknown model {name!r}{hint} (known models: {known})") from None
 
 
 def model_names() -> list[str]:
