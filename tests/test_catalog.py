@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from mhch import catalog
 from mhch.models import registry
 
@@ -66,11 +68,7 @@ def test_the_models_layer_does_not_import_cem() -> None:
 def test_an_unknown_model_name_is_a_key_and_value_error_naming_the_closest() -> None:
     """Lookups catch KeyError, argument checks ValueError: the one error is both, and its text
     is the message itself (a plain KeyError's would be quoted)."""
-    import pytest
-
-    from mhch.catalog import get_spec
-
     with pytest.raises(ValueError) as caught:
-        get_spec("logregg")
+        catalog.get_spec("logregg")
     assert isinstance(caught.value, KeyError)
     assert str(caught.value).startswith("unknown model 'logregg'; did you mean 'logreg'? (known models: ")
