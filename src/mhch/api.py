@@ -110,9 +110,9 @@ class Stream:
         """Score the next utterance and return its decision. ``role``: ``customer`` or ``agent``
         (any case, as in a dialogue file); ``token_ids`` (any 1-D integer sequence or array) for a
         run trained on word ids (where ``text`` is given too, the ids are scored), ``text`` alone
-        for a raw-text run;
-        ``features``: the per-token features a run trained with them needs. A conversation holds
-        at most 1000 utterances (the service's guard, ConversationLimitError past it)."""
+        for a raw-text run; ``features``: the per-token features a run trained with them needs.
+        A conversation holds at most 1000 utterances (the service's guard, ConversationLimitError
+        past it)."""
         if self._closed:
             raise RuntimeError(f"{self.id} was closed; start another with Predictor.stream()")
         decision = self._predictor.add_utterance(
@@ -198,8 +198,8 @@ class TrainResult:
 def train(model: str, data: str | Path, out: str | Path, **options: Any) -> TrainResult:
     """Train one run as ``mhch train`` does (resuming ``out`` when it holds the same run).
     ``options`` are the fields of :class:`mhch.training.RunConfig`: fold, seed, epochs,
-    batch_size, lr, threshold, model_params={...} (each model's own config class, listed by
-    ``mhch train --help``), text={...}, handoff_class_weight, device, ...
+    batch_size, lr, threshold, model_params={...} (each model's own keys, listed by
+    ``mhch models NAME``), text={...}, handoff_class_weight, device, ...
 
     The run seeds Python's, numpy's and torch's global generators (CPU and CUDA) from ``seed``,
     and puts back their earlier state when it returns. What ``mhch train`` warns of (no transfer
