@@ -136,7 +136,9 @@ def _text_epilog() -> str:
 @commands.command(epilog=_text_epilog())
 def train(
     model: str = typer.Option(
-        ..., "--model", help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...)."
+        ...,
+        "--model",
+        help="Registry model name (dami, rssn, logreg, cem-rssn-u, ...; `mhch models` lists them).",
     ),
     data: str = typer.Option(..., "--data", help="Registry dataset name, or a .json/.jsonl dialogue file."),
     data_dir: str | None = typer.Option(
@@ -159,7 +161,9 @@ def train(
         help="Weight of transferable utterances in the handoff loss, for rare transfers (default: none).",
     ),
     param: list[str] | None = typer.Option(
-        None, "--param", help="Model hyperparameter key=value (JSON value), repeatable."
+        None,
+        "--param",
+        help="Model hyperparameter key=value (JSON value), repeatable; `mhch models NAME` lists the keys.",
     ),
     text: list[str] | None = typer.Option(
         None,
