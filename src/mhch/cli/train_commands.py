@@ -214,11 +214,9 @@ def train(
 ) -> None:
     """Train one model on one split; rerunning the same command resumes an interrupted run."""
     from mhch.training.config import RunConfig
-    from mhch.training.device import check_device
     from mhch.training.trainer import train_run
 
     try:
-        check_device(device)
         config = RunConfig(
             model=model,
             model_params=parse_params(param),
