@@ -36,3 +36,19 @@ def test_the_umask_is_read_at_each_write(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "private.txt").stat().st_mode) == 0o600
+
+
+def test_json_files_are_strict_json_with_undefined_numbers_as_null(tmp_path: Path) -> None:
+    import json
+    import math
+
+    record = {"auc": math.nan, "parts": [{"x": math.inf}, (1.5, -math.inf)], "flag": None, "n": 3}
+    expected = {"auc": None, "parts": [{"x": None}, [1.5, None]], "flag": None, "n": 3}
+    atomic.write_json_atomic(tmp_path / "m.json", record)
+    atomic.write_lines_atomic(tmp_path / "e.jsonl", [record])
+    atomic.append_json_line(tmp_path / "e.jsonl", record)
+    texts = [(tmp_path / "m.json").read_text(), *(tmp_path / "e.jsonl").read_text().splitlines()]
+    assert len(texts) == 3
+    for text in texts:  # Python's json would accept NaN; strict parsers (jq, JavaScript) do not
+        assert json.loads(text, parse_constant=lambda name: pytest.fail(name)) == expected
+    assert record["auc"] != record["auc"]  # the caller's object is left as it was

@@ -9,6 +9,7 @@ writer left behind.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
@@ -77,19 +78,37 @@ def write_text_atomic(path: Path | str, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
+def undefined_as_null(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float (an AUC on a part with one class) as None, in
+    nested dicts, lists and tuples too. Python's json would write ``NaN``, which jq, JavaScript
+    and strict parsers refuse; every JSON file and ``--json`` output of mhch goes through this."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: undefined_as_null(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [undefined_as_null(v) for v in obj]
+    return obj
+
+
+def dumps_json(obj: Any, **options: Any) -> str:
+    """Strict JSON text (no ``NaN``: see :func:`undefined_as_null`), non-ASCII kept as is."""
+    return json.dumps(undefined_as_null(obj), ensure_ascii=False, allow_nan=False, **options)
+
+
 def write_json_atomic(path: Path | str, obj: Any) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, ensure_ascii=False, allow_nan=True) + "\n")
+    write_text_atomic(path, dumps_json(obj, indent=2) + "\n")
 
 
 def write_lines_atomic(path: Path | str, records: Iterable[dict[str, Any]]) -> None:
     """Write a JSON Lines file in one piece."""
-    write_text_atomic(path, "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in records))
+    write_text_atomic(path, "".join(dumps_json(r) + "\n" for r in records))
 
 
 def append_json_line(path: Path | str, record: dict[str, Any]) -> None:
     """Append one JSON line and fsync it (a killed run keeps every line it reported)."""
     with open(path, "a", encoding="utf-8") as handle:
-        handle.write(json.dumps(record, ensure_ascii=False) + "\n")
+        handle.write(dumps_json(record) + "\n")
         handle.flush()
         os.fsync(handle.fileno())
 

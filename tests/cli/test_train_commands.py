@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -298,6 +299,19 @@ def test_labels_that_cannot_train_or_choose_a_threshold_are_said(tiny_jsonl: Pat
     bounded = runner.invoke(app, ["threshold", str(run_dir), "--target", "max_ic=0.4"])
     assert bounded.exit_code == 2 and "no transferable utterance, so max_ic cannot tell" in bounded.output
     assert not (run_dir / "threshold.json").exists()
+    # AUC is undefined on a test part with one class: strict JSON (null, never NaN) in the files
+    # and in --json output, NaN again once mhch reads the run back.
+    for text in (
+        (run_dir / "metrics.json").read_text(),
+        *(run_dir / "epochs.jsonl").read_text().splitlines(),
+        runner.invoke(app, ["evaluate", str(run_dir), "--json"]).stdout,
+    ):
+        assert '"auc": null' in text and "NaN" not in text
+        json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in strict JSON"))
+    assert json.loads((run_dir / "metrics.json").read_text())["degenerate"] == "never_transfers"
+    config = RunConfig.model_validate(json.loads((run_dir / "config.json").read_text()))
+    again_metrics = train_run(config, run_dir, progress=False)
+    assert math.isnan(again_metrics["auc"]) and again_metrics["degenerate"] == "never_transfers"
 
 
 def test_a_malformed_option_pair_names_its_own_option(tiny_jsonl: Path, tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ paper's layout with our rows beside the paper's, ranked by F1 on both sides."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from types import ModuleType
 
@@ -263,12 +264,16 @@ def test_a_metric_that_is_no_number_is_named(summarise: ModuleType, tmp_path: Pa
     import json
 
     run = write_run(tmp_path, "logreg", "clothing", 0, {"f1": 0.4})
-    metrics = json.loads((run / "metrics.json").read_text()) | {"auc": None}
+    metrics = json.loads((run / "metrics.json").read_text()) | {"auc": "high"}
     (run / "metrics.json").write_text(json.dumps(metrics))
     with pytest.raises(
         summarise.SummaryError, match="metrics.json: the test metrics holds no number for auc"
     ):
         summarise.load([str(tmp_path)])
+    # null is how mhch writes an undefined metric (an AUC on one class): read as NaN, not refused
+    (run / "metrics.json").write_text(json.dumps(metrics | {"auc": None}))
+    [runs] = summarise.load([str(tmp_path)]).values()
+    assert math.isnan(runs[0, 0]["auc"]) and runs[0, 0]["f1"] == 0.4
 
 
 def test_bad_input_is_one_clear_line(tmp_path: Path) -> None:

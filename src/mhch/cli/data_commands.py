@@ -12,6 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from mhch.atomic import dumps_json
 from mhch.cli.output import EXIT_RUNS_FAILED, fail
 from mhch.data.download import (
     ABSENT,
@@ -121,7 +122,7 @@ def stats(
     for a derived dataset (ssa-makeup-train) also how it was derived (the id map's coverage)."""
     result = _run(lambda: dataset_stats(load_dataset(name, data_dir)))
     if as_json:
-        typer.echo(json.dumps(result.to_dict(), indent=2))
+        typer.echo(dumps_json(result.to_dict(), indent=2))
     else:
         console.print(stats_table(result))
         if result.details:
@@ -145,7 +146,7 @@ def silver(
     if not dataset.has_handoff_labels:
         counts = _run(lambda: silver_counts(dataset))
         if as_json:
-            typer.echo(json.dumps(counts, indent=2))
+            typer.echo(dumps_json(counts, indent=2))
             return
         table = Table(
             title=f"{name}: silver labels (customer & negative -> transferable); no gold to compare"
@@ -161,7 +162,7 @@ def silver(
         return
     report = _run(lambda: silver_report(dataset, n_folds=n_folds))
     if as_json:
-        typer.echo(json.dumps(report, indent=2))
+        typer.echo(dumps_json(report, indent=2))
         return
     table = Table(title=f"{name}: silver labels (customer & negative -> transferable) vs gold")
     for column in (

@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from rich.console import Console
 from rich.table import Table
 
+from mhch.atomic import dumps_json
 from mhch.cli.output import EXIT_INTERRUPTED, fail, warn
 
 if TYPE_CHECKING:
@@ -328,6 +329,6 @@ def evaluate_command(
             soft_wrap=True,
         )
     if as_json:
-        typer.echo(json.dumps({**metrics, "threshold": cut}, indent=2))  # the one these metrics are at
+        typer.echo(dumps_json({**metrics, "threshold": cut}, indent=2))  # the one these metrics are at
     else:
         _out.print(metrics_table(metrics, f"{split} metrics — {run} (threshold {cut:g})"))

@@ -160,8 +160,8 @@ def invalid_cost(y_true: Sequence[int] | np.ndarray, y_pred: Sequence[int] | np.
 
 def auc(y_true: Sequence[int] | np.ndarray, scores: Sequence[float] | np.ndarray) -> float:
     """ROC AUC by the Mann-Whitney rank formula; tied scores share their mean rank (count
-    one half). NaN when only one class is present (metrics.json then holds ``NaN``, which
-    Python's json reads but strict JSON parsers refuse)."""
+    one half). NaN when only one class is present (written ``null`` in metrics.json and
+    ``--json`` output: strict JSON has no NaN)."""
     t = _as_labels(y_true, "y_true", HANDOFF_CLASSES)
     s = np.asarray(scores, dtype=np.float64)
     if s.shape != t.shape:

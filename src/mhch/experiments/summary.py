@@ -115,6 +115,9 @@ def _read(path: Path, what: str, needs: tuple[str, ...], numbers: tuple[str, ...
     missing = [k for k in (*needs, *numbers) if k not in value]
     if missing:
         raise SummaryError(f"{path}: the {what} lacks {', '.join(missing)}")
+    for k in numbers:  # an undefined metric (an AUC on one class) is written null
+        if value[k] is None:
+            value[k] = float("nan")
     odd = [k for k in numbers if isinstance(value[k], bool) or not isinstance(value[k], int | float)]
     if odd:
         raise SummaryError(f"{path}: the {what} holds no number for {', '.join(odd)}")

@@ -69,6 +69,7 @@ __all__ = [
     "environment",
     "is_complete",
     "load_run",
+    "read_metrics",
     "run_lock",
 ]
 
@@ -214,6 +215,17 @@ def is_complete(run_dir: Path) -> bool:
     except (OSError, ValueError):
         return False
     return isinstance(metrics, dict) and "selected_epoch" in metrics
+
+
+# metrics.json keys whose null says something (not degenerate), unlike a metric's null (undefined)
+_NULLABLE_FLAGS = frozenset({"degenerate", "validation_degenerate"})
+
+
+def read_metrics(run_dir: Path) -> dict[str, Any]:
+    """A complete run's metrics.json, with each undefined metric (written null: strict JSON has
+    no NaN) back as NaN, so a finished run's metrics read the same as the run returned them."""
+    metrics = read_json(Path(run_dir) / METRICS, "test metrics")
+    return {k: math.nan if v is None and k not in _NULLABLE_FLAGS else v for k, v in metrics.items()}
 
 
 def read_config(run_dir: Path) -> RunConfig:
@@ -419,7 +431,7 @@ def load_run(run_dir: Path) -> LoadedRun:
             )
         model.eval()
         threshold = read_threshold(run_dir, config.threshold)
-        metrics = read_json(run_dir / METRICS, "test metrics") if is_complete(run_dir) else None
+        metrics = read_metrics(run_dir) if is_complete(run_dir) else None
     except KeyError as err:  # unknown model name from the registry
         raise RunDirError(f"{run_dir}: {err.args[0]}") from None
     truncation = model.truncation

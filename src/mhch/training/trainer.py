@@ -70,6 +70,7 @@ from mhch.training.rundir import (
     code_version,
     environment,
     is_complete,
+    read_metrics,
     run_lock,
 )
 from mhch.training.selection import Selection, labels_to_select_on, selection_value
@@ -779,7 +780,7 @@ def train_run(
                 _check_finished_data(run_dir, config)
                 if on_open is not None:
                     on_open()
-                return read_json(run_dir / METRICS, "test metrics")
+                return read_metrics(run_dir)
             device = torch.device(config.device)
             with _deterministic(device):
                 run = _open_run(config, run_dir, device)
