@@ -388,6 +388,66 @@ def test_a_step_is_tested_against_its_reference_when_a_sibling_setting_lengthens
     assert "batch_size=16" in f1_rows[0][3] and f1_rows[0][5] == "+5.5"
 
 
+def test_each_step_is_tested_against_a_control_that_differs_in_one_more_field(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """--reference-with batch_size=5: the SSA-dialogue step (batch 16) and the SSA-text row at
+    batch 16 against the batch-5 control on the SSA text, paired by seed; the control itself and the
+    row on other vectors without a batch-5 twin are not tested against themselves."""
+    import json
+
+    for batch, text, extra, f1s in (
+        (16, "ssa-makeup-train", None, (0.45, 0.48, 0.47)),
+        (5, "ssa-makeup-train", None, (0.44, 0.46, 0.49)),
+        (16, "ssa-makeup-train", "ssa-makeup-train", (0.54, 0.55, 0.58)),
+    ):
+        for seed, f1 in enumerate(f1s):
+            tag = {"b": batch, "x": int(extra is not None)}
+            run = write_run(
+                tmp_path,
+                "rssn",
+                "makeup2",
+                seed,
+                {"f1": f1},
+                word_vectors="word2vec",
+                batch_size=batch,
+                params=tag,
+            )
+            config = json.loads((run / "config.json").read_text())
+            config |= {"model_params": {}, "word2vec_extra_text": text, "extra_train": extra}
+            (run / "config.json").write_text(json.dumps(config))
+    control = ("makeup2", "word2vec+ssa-makeup-train text")
+    lines = summarise.summary_lines([str(tmp_path)], reference_setting=control, reference_with="batch_size=5")
+    header = "mean diff vs the same model on makeup2 / word2vec+ssa-makeup-train text with batch_size=5 |"
+    assert any(header in row for row in lines)
+    f1_rows = {row.split(" | ")[0].strip("| "): row.split(" | ") for row in lines if " | f1 | " in row}
+    assert set(f1_rows) == {"makeup2", "makeup2+ssa-makeup-train"}, lines
+    assert "batch_size=16" in f1_rows["makeup2"][3] and f1_rows["makeup2"][5] == "+0.3"
+    assert f1_rows["makeup2+ssa-makeup-train"][5] == "+9.3" and f1_rows["makeup2+ssa-makeup-train"][
+        6
+    ].endswith("(3)")
+    # without --reference-with, the control has no batch-5 row on the plain data to be tested against
+    plain = summarise.summary_lines([str(tmp_path)], reference_setting=control)
+    assert not [
+        row for row in plain if " | f1 | " in row and "batch_size=16" in row and row.startswith("| makeup2 |")
+    ]
+
+    runner = CliRunner()
+    missing = runner.invoke(app, ["summarise", str(tmp_path), "--reference-setting", *control,
+                                  "--reference-with", "batch_size=8"])  # fmt: skip
+    assert missing.exit_code == 2
+    assert (
+        "--reference-with batch_size=8: no run at makeup2 / 'word2vec+ssa-makeup-train text' has "
+        in missing.output
+    )
+    assert "batch_size=8 (its batch_size here: 16, 5)" in missing.output
+    alone = runner.invoke(app, ["summarise", str(tmp_path), "--reference-with", "batch_size=5"])
+    assert alone.exit_code == 2 and "give --reference-setting" in alone.output
+    malformed = runner.invoke(app, ["summarise", str(tmp_path), "--reference-setting", *control,
+                                    "--reference-with", "batch_size"])  # fmt: skip
+    assert malformed.exit_code == 2 and "--reference-with 'batch_size': give FIELD=VALUE" in malformed.output
+
+
 def test_the_vectors_column_names_word2vec_epochs_that_are_not_the_default(summarise: ModuleType) -> None:
     meta = {"word_vectors": {"source": "word2vec"}}
     assert summarise.vectors_label({"word_vectors": "word2vec"}, meta) == "word2vec"

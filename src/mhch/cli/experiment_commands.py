@@ -202,6 +202,13 @@ def summarise(
         help="Test every setting against its twin with this config value, e.g. batch_size=32 "
         "(paired t-tests).",
     ),
+    reference_with: str | None = typer.Option(
+        None,
+        "--reference-with",
+        metavar="FIELD=VALUE",
+        help="With --reference-setting: the reference is the setting there with this config value, "
+        "e.g. batch_size=5 (a control that differs in one more field).",
+    ),
     metrics: list[str] | None = typer.Option(
         None,
         "--metrics",
@@ -232,6 +239,8 @@ def summarise(
             "--metrics chooses the rows of the t-test tables; give --reference, --reference-setting "
             "or --against"
         )
+    if reference_with and not reference_setting:
+        raise fail("--reference-with chooses the --reference-setting's reference; give --reference-setting")
     if with_claims and not reference:
         raise fail("--claims tests the CEM settings against a --reference model; give --reference")
     incomplete: list[Path] = []
@@ -247,6 +256,7 @@ def summarise(
             with_claims=with_claims,
             metrics=_split(metrics),
             against=against,
+            reference_with=reference_with,
         )
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None

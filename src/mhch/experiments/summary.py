@@ -13,6 +13,11 @@ that the step closes (the mean difference over the gap, for F1 and GT-I):
     mhch summarise docs/results/ssa-makeup2 --reference-setting makeup2 "word2vec 50 ep"
 
 (quote a label with spaces; the vectors column of the plain table shows each label).
+``--reference-with FIELD=VALUE`` makes the reference the setting there that has this config value,
+whatever the row's: each step against a control that differs in one more field as well,
+
+    mhch summarise docs/results/ssa-makeup2 --reference-setting makeup2 \
+        "word2vec 50 ep+ssa-makeup-train text" --reference-with batch_size=5
 
 ``--paper 1`` (or 3) prints instead the paper's Table 1 (or 3) layout for one dataset: our mean ± sd
 beside the paper's number for every model, whether the run was causal or faithful, each model's rank
@@ -546,13 +551,17 @@ _DATA_AND_VECTOR_FIELDS = frozenset(
 )
 
 
-def _reference_of(key: Key, candidates: list[Key], fields: dict[Key, dict] | None) -> Key | None:
+def _reference_of(
+    key: Key, candidates: list[Key], fields: dict[Key, dict] | None, free: frozenset[str] = frozenset()
+) -> Key | None:
     """The candidate (same model, at the reference data and vectors) of ``key``'s setting: the
-    one whose fields equal its own but for data and vectors, else the one with its params label."""
+    one whose fields equal its own but for data, vectors and ``free``, else the one with its params
+    label."""
     if fields is not None and key in fields:
+        ignored = _DATA_AND_VECTOR_FIELDS | free
 
         def rest(k: Key) -> dict:
-            return {f: v for f, v in fields.get(k, {}).items() if f not in _DATA_AND_VECTOR_FIELDS}
+            return {f: v for f, v in fields.get(k, {}).items() if f not in ignored}
 
         same = [c for c in candidates if c in fields and rest(c) == rest(key)]
         if len(same) == 1:
@@ -567,22 +576,35 @@ def setting_tests(
     vectors: str,
     fields: dict[Key, dict] | None = None,
     metrics: tuple[str, ...] = TESTED,
+    reference_with: tuple[str, Any] | None = None,
+    configs: dict[Key, dict] | None = None,
 ) -> list[str]:
     """Every setting against the same model and parameters on the reference data and vectors
     (issue 15's steps: extra text, extra dialogues, silver labels, each against no extra data), with
     the share of the gap to the paper's number each step closes, where the paper has one. With
     ``fields`` (from :func:`load`) the reference is the setting that differs only in data and
-    vectors, even where a sibling setting (another batch size) lengthened a row's params label."""
+    vectors, even where a sibling setting (another batch size) lengthened a row's params label.
+
+    ``reference_with`` (a config field and its value, with ``configs``) takes as the reference the
+    setting that also has that value, whatever the row's own: a control that differs in one more
+    field (the batch-5 control of the SSA-dialogue step, ``("batch_size", 5)``)."""
+    free: frozenset[str] = frozenset()
     against = f"the same model on {data} / {vectors}"
+    if reference_with is not None:
+        field, value = reference_with
+        free = frozenset({field})
+        against += f" with {field}={json.dumps(value)}"
     lines = _test_header(against, gap=True)
     notes: dict[str, None] = {}
     for key, runs in sorted(groups.items()):
         d, v, model, _params = key
-        if (d, v) == (data, vectors):
+        if (d, v) == (data, vectors) and reference_with is None:
             continue
         candidates = [k for k in groups if k[:3] == (data, vectors, model)]
-        ref_key = _reference_of(key, candidates, fields)
-        ref = None if ref_key is None else groups[ref_key]
+        if reference_with is not None:
+            candidates = [k for k in candidates if (configs or {}).get(k, {}).get(field) == value]
+        ref_key = _reference_of(key, candidates, fields, free)
+        ref = None if ref_key is None or ref_key == key else groups[ref_key]
         if ref is None:
             continue
         if len(runs) >= 2 and len(ref) >= 2:
@@ -592,13 +614,13 @@ def setting_tests(
     return lines + (["", *notes] if notes else [])
 
 
-def parse_against(spec: str) -> tuple[str, Any]:
+def parse_against(spec: str, option: str = "--against") -> tuple[str, Any]:
     """ "batch_size=32" -> ("batch_size", 32): a config field and the value (JSON, else a string)
     whose setting every other one is tested against."""
     name, sep, raw = spec.partition("=")
     name = name.strip()
     if not sep or not name:
-        raise SummaryError(f"--against {spec!r}: give FIELD=VALUE, e.g. batch_size=32")
+        raise SummaryError(f"{option} {spec!r}: give FIELD=VALUE, e.g. batch_size=32")
     try:
         return name, json.loads(raw)
     except ValueError:
@@ -738,6 +760,7 @@ def summary_lines(
     with_claims: bool = False,
     metrics: list[str] | None = None,
     against: str | None = None,
+    reference_with: str | None = None,
 ) -> list[str]:
     """What `mhch summarise` prints: the setting table and the tests asked for (of ``metrics``, by
     default :data:`TESTED`), or (``paper``) the paper's Table 1 or 3 layout for ``data`` (by default
@@ -781,7 +804,28 @@ def summary_lines(
                 f"--reference-setting: no run at {reference_setting[0]} / {reference_setting[1]!r} (data and "
                 f"vectors here: {listed})"
             )
-        lines += ["", *setting_tests(groups, *reference_setting, fields=fields, metrics=tested)]
+        with_value = None if reference_with is None else parse_against(reference_with, "--reference-with")
+        if with_value is not None:
+            field, value = with_value
+            at = [k for k in groups if k[:2] == tuple(reference_setting)]
+            if not any(configs.get(k, {}).get(field) == value for k in at):
+                seen = sorted({json.dumps(configs.get(k, {}).get(field)) for k in at})
+                raise SummaryError(
+                    f"--reference-with {reference_with}: no run at {reference_setting[0]} / "
+                    f"{reference_setting[1]!r} has {field}={json.dumps(value)} (its {field} here: "
+                    f"{', '.join(seen)})"
+                )
+        lines += [
+            "",
+            *setting_tests(
+                groups,
+                *reference_setting,
+                fields=fields,
+                metrics=tested,
+                reference_with=with_value,
+                configs=configs,
+            ),
+        ]
     if against:
         field, value = parse_against(against)
         lines += ["", *field_tests(groups, field, value, fields, configs, metrics=tested)]
