@@ -4,7 +4,6 @@ evaluate, predict and serve through load_run), the writer lock, and stale temp f
 from __future__ import annotations
 
 import json
-import re
 import resource
 import shutil
 import subprocess
@@ -242,12 +241,30 @@ def test_stale_temp_files_are_removed_by_the_next_run(tiny_jsonl: Path, tmp_path
     assert list(run_dir.glob(".*.tmp")) == []
 
 
-def test_a_dialogue_file_named_another_way_is_refused_with_the_way_the_run_named_it(
-    tiny_jsonl: Path, tmp_path: Path
+def test_a_dialogue_file_named_another_way_is_the_same_run_when_it_holds_the_same_dialogues(
+    tiny_jsonl: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """The path of a dialogue file is where it was, not what the run trained on: a relative path
+    from the run's own folder, or a copy, finds the finished run and resumes the unfinished one; a
+    file with other dialogues at the run's own path is still refused."""
     run_dir = tmp_path / "run"
-    train_run(_token_config(tiny_jsonl), run_dir, progress=False)
-    other = tmp_path / "copy.jsonl"
-    shutil.copy(tiny_jsonl, other)
-    with pytest.raises(RunConfigMismatch, match=rf"give it as the run did, '{re.escape(str(tiny_jsonl))}'"):
-        train_run(_token_config(other), run_dir, progress=False)
+    metrics = train_run(_token_config(tiny_jsonl, epochs=2), run_dir, progress=False)
+    copy = tmp_path / "elsewhere" / "copy.jsonl"
+    copy.parent.mkdir()
+    shutil.copy(tiny_jsonl, copy)
+    monkeypatch.chdir(tiny_jsonl.parent)
+    relative = Path(tiny_jsonl.name)
+    for data in (relative, copy):
+        assert train_run(_token_config(data, epochs=2), run_dir, progress=False) == metrics
+    (run_dir / "metrics.json").unlink()  # unfinished: resumes from the checkpoint of epoch 2
+    assert train_run(_token_config(copy, epochs=2), run_dir, progress=False) == metrics
+    assert json.loads((run_dir / "config.json").read_text())["data"] == str(tiny_jsonl)  # as it started
+    lines = copy.read_text().splitlines()
+    copy.write_text("\n".join(lines[:-1]) + "\n")  # one dialogue fewer
+    with pytest.raises(RunConfigMismatch, match="changed since this run finished"):
+        train_run(_token_config(copy, epochs=2), run_dir, progress=False)
+    (run_dir / "metrics.json").unlink()
+    with pytest.raises(RunConfigMismatch, match="the data changed since this run started"):
+        train_run(_token_config(copy, epochs=2), run_dir, progress=False)
+    with pytest.raises(RunConfigMismatch, match="different config"):  # another setting still is
+        train_run(_token_config(copy, epochs=3), run_dir, progress=False)

@@ -130,6 +130,28 @@ def _field_defaults() -> dict[str, Any]:
     }
 
 
+def _is_dialogue_file(data: Any) -> bool:
+    """Whether a config's ``data`` names a dialogue file (not a registered dataset)."""
+    from mhch.data.registry import DATASETS
+
+    return isinstance(data, str) and data not in DATASETS and Path(data).suffix.lower() in (".json", ".jsonl")
+
+
+def _same_config(saved: Any, wanted: dict[str, Any]) -> bool:
+    """``saved`` (config.json's, or a checkpoint's) is the config ``wanted``: equal, or equal but
+    for fields added since it was written, or but for the path of its dialogue file. That path
+    is only where the file was (./logs.jsonl from one folder, /abs/logs.jsonl from another):
+    whether it holds the dialogues the run trained on is checked against meta.json's
+    fingerprint and content digest once it is read."""
+    if (
+        isinstance(saved, dict)
+        and _is_dialogue_file(saved.get("data"))
+        and _is_dialogue_file(wanted.get("data"))
+    ):
+        saved = saved | {"data": wanted["data"]}
+    return saved == wanted or _added_since(saved, wanted)
+
+
 def check_saved_config(run_dir: Path, config: RunConfig) -> None:
     """Refuse to touch a run directory that holds a run with another config."""
     path = run_dir / CONFIG
@@ -137,7 +159,7 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
         return
     saved = read_json(path, "run config")
     wanted = _config_dict(config)
-    if saved == wanted or _added_since(saved, wanted):
+    if _same_config(saved, wanted):
         return
     keys = sorted(set(saved) | set(wanted)) if isinstance(saved, dict) else sorted(wanted)
     diffs = [
@@ -145,17 +167,9 @@ def check_saved_config(run_dir: Path, config: RunConfig) -> None:
         for k in keys
         if not isinstance(saved, dict) or saved.get(k) != wanted.get(k)
     ]
-    hint = ""
-    if isinstance(saved, dict) and [k for k in keys if saved.get(k) != wanted.get(k)] == ["data"]:
-        was, now = str(saved.get("data")), str(wanted.get("data"))
-        if Path(was).suffix in (".json", ".jsonl") and Path(now).suffix in (".json", ".jsonl"):
-            hint = (
-                f" (if {now} is the same file, give it as the run did, {was!r}, from the directory it "
-                "trained in)"
-            )
     raise RunConfigMismatch(
         f"{run_dir} holds a run with a different config ({'; '.join(diffs)}); "
-        f"refusing to resume it: choose another --out directory or delete this one{hint}"
+        "refusing to resume it: choose another --out directory or delete this one"
     )
 
 
@@ -449,7 +463,7 @@ def _resume(run: _Run) -> None:
         return
     state = load_checkpoint(run_dir / CHECKPOINT)
     wanted = _config_dict(run.config)
-    if not _added_since(state.get("config", wanted), wanted):
+    if not _same_config(state.get("config", wanted), wanted):
         raise RunConfigMismatch(
             f"{run_dir / CHECKPOINT} was written by a run with another config; "
             "refusing to resume it: choose another --out directory or delete this one"
