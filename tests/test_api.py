@@ -184,3 +184,20 @@ def test_a_folder_of_other_files_is_refused_as_a_run_directory(tmp_path: Path) -
     with pytest.raises(ValueError, match=r"holds files that are no run's \(notes.txt\) and no config.json"):
         mhch.train("logreg", "synth", tmp_path, epochs=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_a_stream_stops_at_the_limit_load_was_given_and_names_that_argument(run_dir: Path) -> None:
+    from mhch.serving.errors import ConversationLimitError
+
+    live = mhch.load(run_dir, max_utterances=2).stream()
+    live.add("customer", text="你好")
+    live.add("agent", text="您好")
+    with pytest.raises(
+        ConversationLimitError, match=r"already has 2 utterances, the most a stream takes \(mhch"
+    ):
+        live.add("customer", text="转人工")
+    assert len(live.decisions) == 2
+    with pytest.raises(ValueError, match="max_utterances must be >= 1, got 0"):
+        mhch.load(run_dir, max_utterances=0)
+    with pytest.raises(TypeError, match="max_utterances must be an int, got str"):
+        mhch.load(run_dir, max_utterances="5")  # type: ignore[arg-type]

@@ -111,8 +111,8 @@ class Stream:
         (any case, as in a dialogue file); ``token_ids`` (any 1-D integer sequence or array) for a
         run trained on word ids (where ``text`` is given too, the ids are scored), ``text`` alone
         for a raw-text run; ``features``: the per-token features a run trained with them needs.
-        A conversation holds at most 1000 utterances (the service's guard, ConversationLimitError
-        past it)."""
+        A conversation holds at most ``max_utterances`` utterances (:func:`load`'s, 1000 by
+        default; ConversationLimitError past it)."""
         if self._closed:
             raise RuntimeError(f"{self.id} was closed; start another with Predictor.stream()")
         decision = self._predictor.add_utterance(
@@ -141,11 +141,20 @@ class Stream:
 class Predictor:
     """A trained run, ready to score dialogues. From :func:`load`."""
 
-    def __init__(self, run: LoadedRun, threshold: float | None = None) -> None:
+    def __init__(
+        self, run: LoadedRun, threshold: float | None = None, max_utterances: int | None = None
+    ) -> None:
         self.run = run
         self.threshold = float(run.threshold if threshold is None else threshold)
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
+        if max_utterances is not None and (
+            isinstance(max_utterances, bool) or not isinstance(max_utterances, int)
+        ):
+            raise TypeError(f"max_utterances must be an int, got {type(max_utterances).__name__}")
+        if max_utterances is not None and max_utterances < 1:
+            raise ValueError(f"max_utterances must be >= 1, got {max_utterances}")
+        self.max_utterances = max_utterances
         self._streaming: HandoffPredictor | None = None
 
     @property
@@ -177,16 +186,26 @@ class Predictor:
             from mhch.serving.predictor import HandoffPredictor
 
             # No idle expiry: a library caller decides when a conversation ends (Stream.close).
-            self._streaming = HandoffPredictor(self.run, self.threshold, idle_seconds=float("inf"))
+            self._streaming = HandoffPredictor(
+                self.run,
+                self.threshold,
+                idle_seconds=float("inf"),
+                max_utterances=self.max_utterances,
+                limit_hint="the most a stream takes (mhch.load(..., max_utterances={n}) sets it)",
+            )
         return Stream(self._streaming)
 
 
-def load(run_dir: str | Path, threshold: float | None = None) -> Predictor:
+def load(
+    run_dir: str | Path, threshold: float | None = None, *, max_utterances: int | None = None
+) -> Predictor:
     """A run directory written by ``mhch train`` (or :func:`train`); ``threshold`` overrides
-    the run's own (RUN/threshold.json, else its config's)."""
+    the run's own (RUN/threshold.json, else its config's). ``max_utterances``: the most
+    utterances a :meth:`Predictor.stream` conversation takes (default 1000, the service's guard:
+    a stream's state grows with its utterances)."""
     from mhch.training.rundir import load_run
 
-    return Predictor(load_run(Path(run_dir)), threshold)
+    return Predictor(load_run(Path(run_dir)), threshold, max_utterances)
 
 
 @dataclass(frozen=True)

@@ -160,11 +160,14 @@ class HandoffPredictor:
         clock: Callable[[], float] = time.monotonic,
         max_batch: int = DEFAULT_MAX_BATCH,
         batch_wait_ms: float = DEFAULT_BATCH_WAIT_MS,
+        limit_hint: str = "the most this service keeps per conversation (--max-utterances {n})",
     ) -> None:
         """``run``: a run directory or a ``mhch.training.rundir.LoadedRun``. ``threshold``
         overrides the run's own (RUN/threshold.json, else the config's). ``max_batch``: the most
         concurrent conversations' utterances scored in one model step (1: one at a time);
-        ``batch_wait_ms``: how long a step that is not full waits for more (0: none)."""
+        ``batch_wait_ms``: how long a step that is not full waits for more (0: none).
+        ``limit_hint``: what a conversation that reaches ``max_utterances`` is told of it (``{n}``
+        the limit): the service's option, or the Python API's argument."""
         if isinstance(run, str | Path):
             from mhch.training.rundir import load_run
 
@@ -192,6 +195,7 @@ class HandoffPredictor:
         self.vocab = self._inputs.vocab
         self.vocab_size = self._inputs.vocab_size
         self.max_utterances = max_utterances or DEFAULT_MAX_UTTERANCES
+        self._limit_hint = limit_hint
         # N of docs/design/general.md D1 (None: the model has no slot count, nothing to window).
         self.window: int | None = window_size(self.model, self.truncation)
         self._without_encodings = False  # set once the model says it has no utterance encodings
@@ -415,8 +419,8 @@ class HandoffPredictor:
             )
         if index >= self.max_utterances:
             raise ConversationLimitError(
-                f"conversation {cid!r} already has {index} utterances, the most this "
-                f"service keeps per conversation (--max-utterances {self.max_utterances})"
+                f"conversation {cid!r} already has {index} utterances, "
+                + self._limit_hint.format(n=self.max_utterances)
             )
         recent = (*(() if conversation is None else conversation.recent), job.utterance)
         windowed = self.window is not None and index >= self.window
