@@ -352,33 +352,38 @@ def test_each_extra_data_step_is_tested_against_the_same_model_without_it(
     assert len(summarise.load([str(tmp_path)], folds={0})) == 3
 
 
-def test_a_step_is_tested_against_its_reference_when_a_sibling_setting_lengthens_its_label(
-    summarise: ModuleType, tmp_path: Path
-) -> None:
-    """The SSA-text rows at batch 16 and at batch 5 share their labels, so both get batch_size in
-    their params label; the batch-16 one is still tested against the batch-16 row without extra text."""
-    import json
-
-    for batch, text, f1s in (
-        (16, None, (0.40, 0.42)),
-        (16, "ssa-makeup-train", (0.45, 0.48)),
-        (5, "ssa-makeup-train", (0.30, 0.31)),
-    ):
+def _write_rssn_runs(out: Path, *settings: tuple[int, str | None, str | None, tuple[float, ...]]) -> None:
+    """RSSN runs on Makeup2 with word2vec vectors, one per (batch size, word2vec extra text, extra
+    training data, F1 per seed) setting and seed."""
+    for batch, text, extra, f1s in settings:
         for seed, f1 in enumerate(f1s):
+            tag = {"b": batch, "t": int(text is not None), "x": int(extra is not None)}
             run = write_run(
-                tmp_path,
+                out,
                 "rssn",
                 "makeup2",
                 seed,
                 {"f1": f1},
                 word_vectors="word2vec",
                 batch_size=batch,
-                params={"t": int(text is not None)},
+                params=tag,
             )
             config = json.loads((run / "config.json").read_text())
-            (run / "config.json").write_text(
-                json.dumps(config | {"model_params": {}, "word2vec_extra_text": text})
-            )
+            config |= {"model_params": {}, "word2vec_extra_text": text, "extra_train": extra}
+            (run / "config.json").write_text(json.dumps(config))
+
+
+def test_a_step_is_tested_against_its_reference_when_a_sibling_setting_lengthens_its_label(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """The SSA-text rows at batch 16 and at batch 5 share their labels, so both get batch_size in
+    their params label; the batch-16 one is still tested against the batch-16 row without extra text."""
+    _write_rssn_runs(
+        tmp_path,
+        (16, None, None, (0.40, 0.42)),
+        (16, "ssa-makeup-train", None, (0.45, 0.48)),
+        (5, "ssa-makeup-train", None, (0.30, 0.31)),
+    )
     groups = summarise.load([str(tmp_path)])
     text_rows = sorted(k[3] for k in groups if k[1] == "word2vec+ssa-makeup-train text")
     assert len(text_rows) == 2 and all("batch_size=" in p for p in text_rows)  # lengthened labels
@@ -392,30 +397,14 @@ def test_each_step_is_tested_against_a_control_that_differs_in_one_more_field(
     summarise: ModuleType, tmp_path: Path
 ) -> None:
     """--reference-with batch_size=5: the SSA-dialogue step (batch 16) and the SSA-text row at
-    batch 16 against the batch-5 control on the SSA text, paired by seed; the control itself and the
-    row on other vectors without a batch-5 twin are not tested against themselves."""
-    import json
-
-    for batch, text, extra, f1s in (
+    batch 16 against the batch-5 control on the SSA text, paired by seed; the control is not tested
+    against itself."""
+    _write_rssn_runs(
+        tmp_path,
         (16, "ssa-makeup-train", None, (0.45, 0.48, 0.47)),
         (5, "ssa-makeup-train", None, (0.44, 0.46, 0.49)),
         (16, "ssa-makeup-train", "ssa-makeup-train", (0.54, 0.55, 0.58)),
-    ):
-        for seed, f1 in enumerate(f1s):
-            tag = {"b": batch, "x": int(extra is not None)}
-            run = write_run(
-                tmp_path,
-                "rssn",
-                "makeup2",
-                seed,
-                {"f1": f1},
-                word_vectors="word2vec",
-                batch_size=batch,
-                params=tag,
-            )
-            config = json.loads((run / "config.json").read_text())
-            config |= {"model_params": {}, "word2vec_extra_text": text, "extra_train": extra}
-            (run / "config.json").write_text(json.dumps(config))
+    )
     control = ("makeup2", "word2vec+ssa-makeup-train text")
     lines = summarise.summary_lines([str(tmp_path)], reference_setting=control, reference_with="batch_size=5")
     header = "mean diff vs the same model on makeup2 / word2vec+ssa-makeup-train text with batch_size=5 |"
