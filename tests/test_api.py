@@ -201,3 +201,23 @@ def test_a_stream_stops_at_the_limit_load_was_given_and_names_that_argument(run_
         mhch.load(run_dir, max_utterances=0)
     with pytest.raises(TypeError, match="max_utterances must be an int, got str"):
         mhch.load(run_dir, max_utterances="5")  # type: ignore[arg-type]
+
+
+def test_a_model_with_diverged_weights_is_a_clear_error_not_nan_rows(run_dir: Path, tmp_path: Path) -> None:
+    from mhch.serving.batch import predict_file
+    from mhch.serving.errors import ModelOutputError
+
+    predictor = mhch.load(run_dir)
+    with torch.no_grad():
+        for weight in predictor.run.model.parameters():
+            weight.fill_(float("nan"))
+    dialogue = {"id": "d", "utterances": [{"role": "customer", "text": "你好"}]}
+    with pytest.raises(ModelOutputError, match=r"non-finite output for dialogue 0 \('d'\) utterance 0"):
+        predictor.predict([dialogue])
+    source = tmp_path / "in.jsonl"
+    source.write_text(json.dumps({"mhch": 1, **dialogue}, ensure_ascii=False) + "\n", encoding="utf-8")
+    with pytest.raises(ModelOutputError, match="nothing was written"):
+        predict_file(predictor.run, source, tmp_path / "out.jsonl")
+    assert not (tmp_path / "out.jsonl").exists() and sorted(p.name for p in tmp_path.iterdir()) == [
+        "in.jsonl"
+    ]

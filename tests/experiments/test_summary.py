@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 from types import ModuleType
 
@@ -274,6 +275,10 @@ def test_a_metric_that_is_no_number_is_named(summarise: ModuleType, tmp_path: Pa
     (run / "metrics.json").write_text(json.dumps(metrics | {"auc": None}))
     [runs] = summarise.load([str(tmp_path)]).values()
     assert math.isnan(runs[0, 0]["auc"]) and runs[0, 0]["f1"] == 0.4
+    copy = tmp_path / "copy"
+    shutil.copytree(tmp_path / "runs", copy / "runs")  # the same run in two folders counts once
+    [runs] = summarise.load([str(tmp_path), str(copy)]).values()
+    assert list(runs) == [(0, 0)]
 
 
 def test_bad_input_is_one_clear_line(tmp_path: Path) -> None:
@@ -421,6 +426,14 @@ def test_each_step_is_tested_against_a_control_that_differs_in_one_more_field(
         row for row in plain if " | f1 | " in row and "batch_size=16" in row and row.startswith("| makeup2 |")
     ]
 
+    lonely = tmp_path / "lonely"
+    _write_rssn_runs(lonely, (5, "ssa-makeup-train", None, (0.44, 0.46)))
+    assert summarise.summary_lines([str(lonely)], reference_setting=control, reference_with="batch_size=5")[
+        -1
+    ] == (
+        "note: no setting here has a reference on the same model on makeup2 / word2vec+ssa-makeup-train text "
+        "with batch_size=5 (every other field equal) to be tested against"
+    )
     runner = CliRunner()
     missing = runner.invoke(app, ["summarise", str(tmp_path), "--reference-setting", *control,
                                   "--reference-with", "batch_size=8"])  # fmt: skip

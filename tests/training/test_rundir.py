@@ -261,8 +261,12 @@ def test_a_dialogue_file_named_another_way_is_the_same_run_when_it_holds_the_sam
     assert json.loads((run_dir / "config.json").read_text())["data"] == str(tiny_jsonl)  # as it started
     lines = copy.read_text().splitlines()
     copy.write_text("\n".join(lines[:-1]) + "\n")  # one dialogue fewer
-    with pytest.raises(RunConfigMismatch, match="changed since this run finished"):
+    with pytest.raises(
+        RunConfigMismatch, match="copy.jsonl holds other dialogues than the run's .*tiny.jsonl"
+    ):
         train_run(_token_config(copy, epochs=2), run_dir, progress=False)
+    with pytest.raises(RunConfigMismatch, match="cannot read .*typo.jsonl, given for its .*tiny.jsonl"):
+        train_run(_token_config(tmp_path / "typo.jsonl", epochs=2), run_dir, progress=False)
     (run_dir / "metrics.json").unlink()
     with pytest.raises(RunConfigMismatch, match="the data changed since this run started"):
         train_run(_token_config(copy, epochs=2), run_dir, progress=False)

@@ -29,3 +29,18 @@ def test_a_numpy_integer_is_a_count() -> None:
 
     config = RunConfig(model="rssn", data="makeup2", seed=np.int64(3), epochs=np.int32(2))
     assert (config.seed, config.epochs) == (3, 2) and type(config.seed) is int
+
+
+@pytest.mark.parametrize("field", ["lr", "weight_decay", "threshold"])
+@pytest.mark.parametrize("value", [float("inf"), float("nan")])
+def test_a_setting_is_a_finite_number(field: str, value: float) -> None:
+    """JSON has no inf or NaN: a config.json would hold null and the run would refuse itself."""
+    with pytest.raises(ValueError, match="finite number"):
+        RunConfig(model="logreg", data="synth", **{field: value})
+
+
+def test_a_model_parameter_is_a_finite_number() -> None:
+    from mhch.models.rssn import RSSNConfig
+
+    with pytest.raises(ValueError, match="eta_s\n.*finite number"):
+        RSSNConfig(eta_s=float("inf"))

@@ -160,7 +160,7 @@ class SynthParams(BaseModel):
     """The knobs of the generative story (module docstring). The defaults give about 10%
     transferable utterances and satisfaction roughly 21% / 39% / 40%."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     min_utterances: int = Field(5, ge=1)
     max_utterances: int = Field(30, ge=1)

@@ -110,6 +110,15 @@ class SummaryError(ValueError):
     """A folder or run record the summary cannot read, named with what is wrong."""
 
 
+def _same_metrics(a: dict, b: dict) -> bool:
+    """Equal metrics, an undefined one (NaN) equal to itself: the same run in two folders."""
+    return a.keys() == b.keys() and all(
+        a[k] == b[k]
+        or (isinstance(a[k], float) and isinstance(b[k], float) and a[k] != a[k] and b[k] != b[k])
+        for k in a
+    )
+
+
 def _read(path: Path, what: str, needs: tuple[str, ...], numbers: tuple[str, ...] = ()) -> dict:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
@@ -190,7 +199,7 @@ def load(
             _fields, runs = raw[key].setdefault(full, (setting, {}))
             config_of.setdefault((key, full), config)
             at = (config["fold"], config["seed"])
-            if at in runs and runs[at][1] != metrics:
+            if at in runs and not _same_metrics(runs[at][1], metrics):
                 raise SummaryError(
                     f"{runs[at][0]} and {run}: two runs of one setting at fold {at[0]}, seed {at[1]} with "
                     "different metrics; summarise them apart"
@@ -611,6 +620,9 @@ def setting_tests(
             lines += _test_rows(key, runs, ref, gap=True, metrics=metrics)
         else:
             notes[_too_few(key, runs, ref, against)] = None
+    if len(lines) == 2 and not notes:
+        note = f"note: no setting here has a reference on {against} (every other field equal)"
+        return [note + " to be tested against"]
     return lines + (["", *notes] if notes else [])
 
 

@@ -58,14 +58,14 @@ def require_labels(
 class ModelConfig(BaseModel):
     """Base of every model's hyperparameters. Unknown keys are errors, not silently ignored."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class TrainingDefaults(BaseModel):
     """A model's documented optimiser settings. How batches are truncated is not here: it is the
     built model's own ``truncation`` (from its config, e.g. ``slots``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     lr: float
     weight_decay: float  # coupled L2 (torch Adam weight_decay), as the originals' l2_loss

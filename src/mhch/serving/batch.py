@@ -9,7 +9,7 @@ original's cut, and its rows past N say so (``scored`` false, ``reason``).
 
 from __future__ import annotations
 
-import json
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +17,12 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mhch.atomic import atomic_path
+from mhch.atomic import atomic_path, dumps_json
 from mhch.data.batching import BeyondLimit, Truncation, beyond_limit, collate, iterate_batches
 from mhch.data.schema import Dialogue, Utterance
 from mhch.models.base import MHCHModel, ModelOutput
 from mhch.serving.decisions import UtteranceDecision, decisions_at_last, decisions_from_output
+from mhch.serving.errors import ModelOutputError
 
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
@@ -177,7 +178,14 @@ def prediction_rows(
                 row["dialogue_index"] = number
             row["scored"] = i < len(scored_part)
             if i < len(scored_part):
-                row.update(scored_part[i].to_dict(), reason=None)
+                decision = scored_part[i]
+                if not all(math.isfinite(v) for v in (decision.probability, *(decision.user_state or []))):
+                    raise ModelOutputError(
+                        f"the model gave a non-finite output for dialogue {number} ({dialogue.id!r}) "
+                        f"utterance {i} (transfer probability {decision.probability}): its weights may "
+                        "have diverged; retrain the run (nothing was written)"
+                    )
+                row.update(decision.to_dict(), reason=None)
             else:
                 row.update(
                     index=i, role=utterance.role.value, transfer_probability=None, transfer=None,
@@ -263,7 +271,7 @@ def predict_file(
     # Streamed row by row into the temp file: a large input never needs its output in memory.
     with atomic_path(out_path) as tmp, open(tmp, "w", encoding="utf-8") as handle:
         for row in prediction_rows(dialogues, decisions, threshold, reason, with_index=True):
-            handle.write(json.dumps(row, ensure_ascii=False) + "\n")
+            handle.write(dumps_json(row) + "\n")
             rows += 1
             scored += row["scored"]
     return PredictSummary(

@@ -64,7 +64,7 @@ CHINESE_SHARE = 0.5  # language=auto: zh when at least this share of training ut
 
 
 class TextOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     language: Literal["auto", "zh", "en"] = Field(
         default="auto",

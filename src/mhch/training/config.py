@@ -34,7 +34,7 @@ Count = Annotated[StrictInt, BeforeValidator(_numpy_int)]
 
 
 class RunConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model: str  # registry name: dami, rssn, logreg, cem-rssn-u, ...
     model_params: dict[str, Any] = Field(default_factory=dict)  # validated by the model's own config class

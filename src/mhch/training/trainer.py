@@ -215,12 +215,25 @@ def _check_finished_data(run_dir: Path, config: RunConfig) -> None:
 
     meta_path = run_dir / META
     meta = read_json(meta_path, "run metadata") if meta_path.exists() else {}
+    config_path = run_dir / CONFIG
+    named = read_json(config_path, "run config").get("data") if config_path.exists() else config.data
     for what, name, saved, digest in recorded_inputs(config, meta):
+        # config.json's own dialogue file, or another path to it (_same_config): only the former
+        # may be missing (another machine, a moved file), since the latter is what was asked for
+        elsewhere = what == "data" and name != named
         try:
             current = load_dataset(name, data_dir=config.data_dir)
-        except OSError:  # not here (another machine, a moved file): nothing to compare
-            continue
+        except OSError as err:
+            if not elsewhere:
+                continue  # nothing here to compare
+            raise RunConfigMismatch(f"{run_dir}: cannot read {name}, given for its {named} ({err})") from None
         if not matches_trained_data(current.fingerprint, current.content_digest, saved, digest):
+            if elsewhere:
+                raise RunConfigMismatch(
+                    f"{run_dir}: {name} holds other dialogues than the run's {named} held when it trained "
+                    f"(fingerprint {saved[:12]} -> {current.fingerprint[:12]}); train into another --out "
+                    "directory to train on them"
+                )
             raise RunConfigMismatch(
                 f"{run_dir}: the {what} ({name}) changed since this run finished (fingerprint {saved[:12]} "
                 f"-> {current.fingerprint[:12]}), so its metrics are of the old data; train into another "
