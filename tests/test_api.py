@@ -199,6 +199,9 @@ def test_a_stream_stops_at_the_limit_load_was_given_and_names_that_argument(run_
     assert len(live.decisions) == 2
     with pytest.raises(ValueError, match="max_utterances must be >= 1, got 0"):
         mhch.load(run_dir, max_utterances=0)
+    import numpy as np
+
+    assert mhch.load(run_dir, max_utterances=np.int64(3)).max_utterances == 3
     with pytest.raises(TypeError, match="max_utterances must be an int, got str"):
         mhch.load(run_dir, max_utterances="5")  # type: ignore[arg-type]
 

@@ -13,6 +13,7 @@ first use, so ``import mhch`` stays light.
 from __future__ import annotations
 
 import contextlib
+import numbers
 import uuid
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
@@ -149,9 +150,10 @@ class Predictor:
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
         if max_utterances is not None and (
-            isinstance(max_utterances, bool) or not isinstance(max_utterances, int)
+            isinstance(max_utterances, bool) or not isinstance(max_utterances, numbers.Integral)
         ):
             raise TypeError(f"max_utterances must be an int, got {type(max_utterances).__name__}")
+        max_utterances = None if max_utterances is None else int(max_utterances)  # a numpy integer too
         if max_utterances is not None and max_utterances < 1:
             raise ValueError(f"max_utterances must be >= 1, got {max_utterances}")
         self.max_utterances = max_utterances
