@@ -196,7 +196,11 @@ def test_the_model_fits_its_statistics_on_the_training_part_only(
     explicit = train_run(
         _config(tiny_jsonl, epochs=1, handoff_class_weight=2.0), tmp_path / "x", progress=False
     )
-    assert explicit and json.loads((tmp_path / "x" / "meta.json").read_text())["handoff_class_weight"] == 2.0
+    explicit_meta = json.loads((tmp_path / "x" / "meta.json").read_text())
+    assert explicit and explicit_meta["handoff_class_weight"] == 2.0
+    # the description says the weight was given, not computed from the balance
+    assert explicit_meta["model_description"]["class_weight"] == "given"
+    assert explicit_meta["model_description"]["handoff_class_weight"] == 2.0
 
 
 def test_a_run_saved_before_a_new_config_field_still_resumes(tiny_jsonl: Path, tmp_path: Path) -> None:

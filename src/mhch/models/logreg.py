@@ -108,6 +108,7 @@ class LogisticRegression(MHCHModel):
         self.use_previous = previous
         self.use_position = position
         self.class_weight = class_weight
+        self._own_weight: float | None = None  # the weight class_weight gave (fit_training_part)
         # padding_idx=0 keeps pad tokens out of the sums; mode="sum" makes repeated tokens count.
         self.token_weights = nn.EmbeddingBag(vocab_size, 1, mode="sum", padding_idx=0)
         nn.init.zeros_(self.token_weights.weight)
@@ -134,14 +135,17 @@ class LogisticRegression(MHCHModel):
             self.idf.copy_(_idf(dialogues, self.idf.numel()).to(self.idf))
         if self.class_weight == "balanced":
             self.handoff_class_weight = _balanced_weight(dialogues)
+        self._own_weight = self.handoff_class_weight
 
     def describe(self) -> dict[str, Any]:
+        # "given": the trainer replaced the weight class_weight gave (RunConfig.handoff_class_weight)
+        own = self.handoff_class_weight == self._own_weight
         return {
             "mode": None,
             "features": self.features,
             "previous": self.use_previous,
             "position": self.use_position,
-            "class_weight": self.class_weight,
+            "class_weight": self.class_weight if own else "given",
             "handoff_class_weight": self.handoff_class_weight,
         }
 
