@@ -22,6 +22,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("api") / "run"
     result = mhch.train("logreg", FIXTURE, out, epochs=2, n_folds=3, batch_size=4, text={"min_count": 1})
     assert isinstance(result, mhch.TrainResult) and result.run_dir == out
+    assert {result: 1}[mhch.TrainResult(out, dict(result.metrics))] == 1  # hashable, by its directory
     assert result.metrics == json.loads((out / "metrics.json").read_text())
     return out
 

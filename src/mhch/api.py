@@ -215,6 +215,9 @@ class TrainResult:
     run_dir: Path
     metrics: dict[str, Any] = field(default_factory=dict)  # metrics.json: test metrics and flags
 
+    def __hash__(self) -> int:  # by directory (the dict field has no hash): a run is its directory
+        return hash(self.run_dir)
+
 
 def train(model: str, data: str | Path, out: str | Path, **options: Any) -> TrainResult:
     """Train one run as ``mhch train`` does (resuming ``out`` when it holds the same run).
