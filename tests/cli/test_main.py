@@ -257,3 +257,34 @@ def test_every_command_answers_bad_input_with_an_error_not_a_traceback(
             assert result.exit_code != 0, shown
             assert "Traceback" not in result.output, shown
             assert needle in result.output, shown
+
+
+def test_ctrl_c_while_the_command_line_starts_up_is_one_line_and_status_130(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An interrupt that lands while mhch.cli.main is still being imported (numpy, pydantic, the
+    command modules) never reaches a command's own handler: the script's entry point takes it."""
+    import importlib.abc
+
+    from mhch.cli import entry
+
+    class InterruptedImport(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):  # type: ignore[no-untyped-def]
+            if name == "mhch.cli.main":
+                raise KeyboardInterrupt
+            return None
+
+    monkeypatch.delitem(sys.modules, "mhch.cli.main")
+    monkeypatch.setattr(sys, "meta_path", [InterruptedImport(), *sys.meta_path])
+    with pytest.raises(SystemExit) as exited:
+        entry.main()
+    assert exited.value.code == 130 and capsys.readouterr().err == "interrupted\n"
+
+
+def test_the_script_runs_the_app(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mhch.cli import entry
+
+    monkeypatch.setattr(sys, "argv", ["mhch", "--help"])
+    with pytest.raises(SystemExit) as exited:
+        entry.main()
+    assert exited.value.code == 0
