@@ -9,7 +9,6 @@ original's cut, and its rows past N say so (``scored`` false, ``reason``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -179,7 +178,7 @@ def prediction_rows(
             row["scored"] = i < len(scored_part)
             if i < len(scored_part):
                 decision = scored_part[i]
-                if not all(math.isfinite(v) for v in (decision.probability, *(decision.user_state or []))):
+                if not decision.is_finite():
                     raise ModelOutputError(
                         f"the model gave a non-finite output for dialogue {number} ({dialogue.id!r}) "
                         f"utterance {i} (transfer probability {decision.probability}): its weights may "

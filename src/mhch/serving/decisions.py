@@ -3,6 +3,7 @@ predictor and the offline (batch and file) paths so that both report the same th
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +20,10 @@ class UtteranceDecision:
     transfer: bool  # probability > threshold
     threshold: float
     user_state: list[float] | None = None  # CEM models: extras["user_state"] at this utterance
+
+    def is_finite(self) -> bool:
+        """Whether the probability and user state are numbers (NaN or inf: diverged weights)."""
+        return all(math.isfinite(v) for v in (self.probability, *(self.user_state or [])))
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -34,7 +34,6 @@ recording, and by ``/score`` and deletions.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -139,8 +138,7 @@ _Step = Callable[[list[_Row]], list[tuple[UtteranceDecision, Any]]]  # a group o
 def _check_finite(decisions: Sequence[UtteranceDecision], model_name: str) -> None:
     """A non-finite probability or user state is a failed request, never a 200 answer."""
     for d in decisions:
-        values = [d.probability, *(d.user_state or [])]
-        if not all(math.isfinite(v) for v in values):
+        if not d.is_finite():
             raise ModelOutputError(
                 f"model {model_name!r} gave a non-finite output for utterance {d.index} "
                 f"(transfer probability {d.probability}); nothing was recorded"
