@@ -129,7 +129,8 @@ def test_a_stream_takes_what_a_notebook_has_and_closes_once(tmp_path: Path) -> N
         {"id": "a", "utterances": [{"role": "customer", "token_ids": ids}, {"role": "agent", "text": "hi"}]}
     ]
     with pytest.raises(
-        ValueError, match=r"1 utterance\(s\) without token ids, the first dialogue 0 \('a'\) utterance 1"
+        ValueError,
+        match=r"dialogue 0 \('a'\) utterance 1: this model was trained on token ids .* send 'token_ids'",
     ):
         predictor.predict(text_only)
 
@@ -225,3 +226,31 @@ def test_a_model_with_diverged_weights_is_a_clear_error_not_nan_rows(run_dir: Pa
     assert not (tmp_path / "out.jsonl").exists() and sorted(p.name for p in tmp_path.iterdir()) == [
         "in.jsonl"
     ]
+
+
+def test_evaluate_on_other_data_refuses_a_part_holding_dialogues_the_run_trained_on(
+    run_dir: Path, tmp_path: Path
+) -> None:
+    from mhch.data.readers.jsonl import dialogue_to_record
+    from mhch.data.splits import make_split
+
+    # the run's own file under another name: its test part is the held-out one, same metrics
+    copy = tmp_path / "copy.jsonl"
+    copy.write_bytes(FIXTURE.read_bytes())
+    assert mhch.evaluate(run_dir, data=copy) == mhch.evaluate(run_dir)
+    # an edited copy that splits otherwise: its "test" part holds dialogues the run trained on
+    train = make_split(load_dataset(FIXTURE), fold=0, n_folds=3).train
+    edited = tmp_path / "edited.jsonl"
+    edited.write_text("".join(json.dumps(dialogue_to_record(d)) + "\n" for d in train), encoding="utf-8")
+    with pytest.raises(
+        ValueError, match=r"edited\.jsonl: \d+ of the \d+ dialogues of its test part .* trained on"
+    ):
+        mhch.evaluate(run_dir, data=edited)
+    # other dialogues altogether (a cross-domain check) are evaluated
+    other = tmp_path / "other.jsonl"
+    records = [dialogue_to_record(d) for d in train]
+    for record in records:
+        for u in record["utterances"]:
+            u["text"] = u["text"] + "吗"
+    other.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
+    assert "f1" in mhch.evaluate(run_dir, data=other)

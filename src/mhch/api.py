@@ -272,7 +272,7 @@ def evaluate(
     cut = run.threshold if threshold is None else threshold
     if not 0.0 <= cut <= 1.0:
         raise ValueError(f"threshold must be in [0, 1], got {cut}")
-    # ``data`` is other data, not checked against the run's (so not offered as the way to its own)
+    # ``data`` is other data: refused where its part holds dialogues the run trained on
     dialogues = split_part_of_run(
         run, split, None if data is None else str(data), None if data_dir is None else str(data_dir)
     )

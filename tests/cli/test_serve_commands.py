@@ -280,7 +280,8 @@ def test_threshold_finds_a_run_trained_on_a_relative_path_from_elsewhere(
     lost = runner.invoke(app, ["threshold", "work/run", "--target", "f1"])
     assert lost.exit_code == 2 and "relative to the directory it trained in" in lost.output, lost.output
     assert "give --data with its path now" in lost.output
-    # evaluate's --data evaluates other data, unchecked: it is not offered as the way to the run's own
+    # evaluate's --data evaluates other data, checked for the run's own dialogues only where the run's
+    # data is found: so it is not offered as the way to the run's own file from elsewhere
     lost_evaluate = runner.invoke(app, ["evaluate", "work/run"])
     assert lost_evaluate.exit_code == 2 and "run from there)" in lost_evaluate.output, lost_evaluate.output
     found = runner.invoke(app, ["threshold", "work/run", "--target", "f1", "--data", "work/logs.jsonl"])

@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import pytest
 from serving_helpers import FIXTURE, TinyRun
 
 from mhch.serving.batch import predict_file
@@ -29,3 +30,41 @@ def test_predict_file_writes_one_row_per_utterance(tiny_run: TinyRun, tmp_path: 
     assert first["transfer"] == (first["transfer_probability"] > 0.3)
     assert len(first["user_state"]) == 3
     assert [p.name for p in out.parent.iterdir()] == ["rows.jsonl"]
+
+
+def _write(path: Path, *records: dict) -> Path:
+    path.write_text("".join(json.dumps(r, ensure_ascii=False) + "\n" for r in records), encoding="utf-8")
+    return path
+
+
+def test_a_file_is_checked_utterance_by_utterance_as_the_service_checks_a_request(
+    tiny_run: TinyRun, tmp_path: Path
+) -> None:
+    # A raw-text run given token ids: ids of another vocabulary would be read as its own. The
+    # service answers 422; a file gets the same refusal, naming where, and no output file.
+    out = tmp_path / "rows.jsonl"
+    text_then_ids = {
+        "id": "p",
+        "utterances": [{"role": "customer", "text": "你好"}, {"role": "customer", "token_ids": [2, 3]}],
+    }
+    with pytest.raises(
+        ValueError, match=r"ids\.jsonl: dialogue 0 \('p'\) utterance 1: this model was trained on raw text"
+    ):
+        predict_file(tiny_run.run, _write(tmp_path / "ids.jsonl", text_then_ids), out)
+    assert not out.exists()
+    # A token-id run (no vocabulary): the features it trained with are required, ids must fit.
+    ids_run = dataclasses.replace(tiny_run.run, vocab=None)
+    features = {"tf": [0.5, 0.25], "pos": [1, 2], "sentiment_score": 0.5}
+    without = {"id": "q", "utterances": [{"role": "customer", "token_ids": [2, 3]}]}
+    with pytest.raises(
+        ValueError, match=r"dialogue 0 \('q'\) utterance 0: this model needs the per-utterance"
+    ):
+        predict_file(ids_run, _write(tmp_path / "nofeat.jsonl", without), out)
+    too_big = {"id": "r", "utterances": [{"role": "customer", "token_ids": [2, 10**6], "features": features}]}
+    with pytest.raises(
+        ValueError, match=r"\('r'\) utterance 0: token id 1000000 is outside the model's vocabulary"
+    ):
+        predict_file(ids_run, _write(tmp_path / "big.jsonl", too_big), out)
+    assert not out.exists()
+    good = {"id": "s", "utterances": [{"role": "customer", "token_ids": [2, 3], "features": features}]}
+    assert predict_file(ids_run, _write(tmp_path / "good.jsonl", good), out).rows == 1

@@ -10,7 +10,7 @@ original's cut, and its rows past N say so (``scored`` false, ``reason``).
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -196,26 +196,37 @@ def prediction_rows(
 
 
 def prepare_dialogues(run: LoadedRun, dialogues: Sequence[Dialogue], source: str) -> list[Dialogue]:
-    """Dialogues as the run's model takes them: text tokenised with the run's vocabulary, or
-    a clear error naming ``source`` when a token-id run gets text only."""
-    if run.vocab is not None:
-        from mhch.serving.inputs import UtteranceChecker
-        from mhch.text.prepare import apply_text
+    """Dialogues as the run's model takes them, checked utterance by utterance as the service
+    checks a request (:class:`~mhch.serving.inputs.UtteranceChecker`), so a file and a live
+    conversation get the same decisions or the same refusal: text tokenised with the run's
+    vocabulary, or token ids and features within what the model was trained on. An error names
+    ``source``, the dialogue and the utterance."""
+    from mhch.serving.inputs import InvalidUtteranceError, UtteranceChecker
 
-        # what the live path computes: the trained features the model reads, no sentiment label
-        reads = UtteranceChecker(run.vocab, run.data_info, run.model.input_features()).required
-        return list(apply_text(dialogues, run.vocab, features=reads, sentiment_labels=False))
-    missing = [
-        (i, d, j) for i, d in enumerate(dialogues) for j, u in enumerate(d.utterances) if u.token_ids is None
-    ]
-    if missing:
-        i, dialogue, j = missing[0]
-        raise ValueError(
-            f"{source}: {len(missing)} utterance(s) without token ids, the first dialogue {i} "
-            f"({dialogue.id!r}) utterance {j}, but run {run.config.model!r} was trained on token ids (no "
-            "vocabulary to tokenise text with)"
-        )
-    return list(dialogues)
+    # what the live path computes: the trained features the model reads, no sentiment label
+    checker = UtteranceChecker(run.vocab, run.data_info, run.model.input_features())
+    checked = []
+    for i, dialogue in enumerate(dialogues):
+        utterances = []
+        for j, u in enumerate(dialogue.utterances):
+            # a feature the run never trained with (raw_length, which readers of the published
+            # data add) is left out, as a model ignores it; a request is told to leave it out
+            features = {k: v for k, v in u.features.items() if k in checker.trained}
+            try:
+                if run.vocab is not None:
+                    checker.check_text(u.text, u.token_ids, features)
+                    utterances.append(replace(u, features=features))
+                else:
+                    made = checker.make_utterance(u.role, u.text, u.token_ids, features)
+                    utterances.append(replace(u, token_ids=made.token_ids, features=made.features))
+            except InvalidUtteranceError as err:
+                raise ValueError(f"{source}: dialogue {i} ({dialogue.id!r}) utterance {j}: {err}") from None
+        checked.append(replace(dialogue, utterances=utterances))
+    if run.vocab is None:
+        return checked
+    from mhch.text.prepare import apply_text
+
+    return list(apply_text(checked, run.vocab, features=checker.required, sentiment_labels=False))
 
 
 @dataclass(frozen=True)

@@ -65,15 +65,7 @@ class UtteranceChecker:
         except ValueError:
             raise InvalidUtteranceError(f"role must be 'customer' or 'agent', got {role!r}") from None
         if self.vocab is not None:
-            if text is None:
-                raise InvalidUtteranceError("this model was trained on raw text: send 'text'")
-            if not isinstance(text, str):
-                raise InvalidUtteranceError(f"'text' must be a string, got {type(text).__name__}")
-            if token_ids is not None or features:
-                raise InvalidUtteranceError(
-                    "this model was trained on raw text: send 'text' only (token ids and features "
-                    "are computed from it)"
-                )
+            self.check_text(text, token_ids, features)
             # Imported here: raw-text support (jieba, SnowNLP) is only loaded for raw-text runs.
             from mhch.text.prepare import prepare_utterance
 
@@ -98,6 +90,19 @@ class UtteranceChecker:
                 f"token id {bad[0]} is outside the model's vocabulary of {self.vocab_size} ids"
             )
         return Utterance(role=role, token_ids=ids, text=text, features=self._check_features(ids, features))
+
+    def check_text(self, text: Any, token_ids: Any = None, features: Mapping[str, Any] | None = None) -> None:
+        """Refuse what a raw-text model cannot take: no text, or token ids / features beside it
+        (ids of another vocabulary would be read as this one's)."""
+        if text is None:
+            raise InvalidUtteranceError("this model was trained on raw text: send 'text'")
+        if not isinstance(text, str):
+            raise InvalidUtteranceError(f"'text' must be a string, got {type(text).__name__}")
+        if token_ids is not None or features:
+            raise InvalidUtteranceError(
+                "this model was trained on raw text: send 'text' only (token ids and features "
+                "are computed from it)"
+            )
 
     def make_dialogue(self, utterances: Sequence[Mapping[str, Any]]) -> list[Utterance]:
         """:meth:`make_utterance` for each item (``role`` and ``text`` or ``token_ids``, optional

@@ -260,6 +260,49 @@ def _is_relative_file(name: str) -> bool:
     return path.suffix in (".json", ".jsonl") and not path.expanduser().is_absolute()
 
 
+def _dialogue_key(dialogue: Dialogue) -> tuple[Any, ...]:
+    """What makes two dialogues the same for a leak check: their turns' roles and words."""
+    return tuple(
+        (u.role.value, u.text if u.text is not None else tuple(u.token_ids or ()))
+        for u in dialogue.utterances
+    )
+
+
+def _refuse_trained_on(
+    dialogues: list[Dialogue],
+    config: RunConfig,
+    data: str,
+    part: str,
+    data_dir: str | None,
+    trained_fingerprint: str,
+    trained_digest: str | None,
+) -> None:
+    """Refuse other data whose ``part`` holds dialogues the run trained on or selected its epoch
+    on (an edited copy of its own file, mostly), so its metrics would not be held-out ones. Checked
+    where the run's own data is still there as it trained on it; else there is nothing to check
+    against."""
+    from mhch.data.readers import DatasetError
+    from mhch.data.registry import load_dataset
+    from mhch.data.splits import make_split
+
+    try:
+        own = load_dataset(config.data, data_dir=data_dir if data_dir is not None else config.data_dir)
+    except (DatasetError, OSError):
+        return
+    if not matches_trained_data(own.fingerprint, own.content_digest, trained_fingerprint, trained_digest):
+        return
+    own_split = make_split(own, fold=config.fold, n_folds=config.n_folds)
+    seen = {_dialogue_key(d) for d in (*own_split.train, *own_split.validation)}
+    leaked = [d for d in dialogues if _dialogue_key(d) in seen]
+    if leaked:
+        raise ValueError(
+            f"{data}: {len(leaked)} of the {len(dialogues)} dialogues of its {part} part (the first "
+            f"{leaked[0].id!r}) are dialogues the run trained on or selected its epoch on (the train and "
+            f"validation parts of {config.data}), so its metrics would not be held out; if this is the run's "
+            "file edited, retrain on it, and evaluate on dialogues the run has not seen"
+        )
+
+
 def split_part_for_run(
     config: RunConfig,
     vocab: Any | None,
@@ -312,6 +355,8 @@ def split_part_for_run(
     dialogues = list(getattr(split, part))
     if not dialogues:
         raise ValueError(f"dataset {dataset.name!r}: the {part} part of the split is empty")
+    if not own_data and part != "train" and trained_fingerprint is not None:
+        _refuse_trained_on(dialogues, config, data or "", part, data_dir, trained_fingerprint, trained_digest)
     if needs_text_preparation(dialogues):
         if vocab is None:
             raise ValueError(

@@ -31,9 +31,7 @@ def _dialogues() -> list[Dialogue]:
                     sentiment=Sentiment.NEGATIVE,
                     features={"tf": [0.16625173389911652, 1 / 3], "pos": [1, 2], "raw_length": 2},
                 ),
-                Utterance(
-                    Role.AGENT, token_ids=[], label=Handoff.NORMAL, features={"sentiment_score": -0.05}
-                ),
+                Utterance(Role.AGENT, token_ids=[], label=Handoff.NORMAL, features={"sentiment_score": 0.45}),
             ],
         ),
         Dialogue(id="d1", utterances=[Utterance(Role.AGENT, text="亲，您好")]),
@@ -148,7 +146,12 @@ def test_numpy_feature_values_are_written_as_plain_numbers(tmp_path: Path) -> No
 @pytest.mark.parametrize(
     ("feature", "value", "message"),
     [
-        ("sentiment_score", "high", "features.sentiment_score must be a finite number, got 'high'"),
+        ("sentiment_score", "high", r"sentiment_score must be a finite number in \[0, 1\], got .high."),
+        # the ranges the service accepts: a training file must not hold what live input may not
+        ("sentiment_score", 3, r"features.sentiment_score must be a finite number in \[0, 1\], got 3"),
+        ("sentiment_score", -0.05, "features.sentiment_score must be a finite number in"),
+        ("tf", [0.5, 5], r"features.tf must hold scaled term frequencies in \[0, 1\], got \[0.5, 5\]"),
+        ("tf", [-0.1, 0.5], "features.tf must hold scaled term frequencies in"),
         ("sentiment_score", float("nan"), "features.sentiment_score must be a finite number"),
         ("sentiment_score", True, "features.sentiment_score must be a finite number"),
         ("tf", "x", "features.tf must be a list of finite numbers, got 'x'"),

@@ -111,10 +111,15 @@ def _feature_problems(features: dict[str, Any], token_ids: list[int] | None, at:
             problems.append(f"{at}: features.{name} must be a list of {what}, got {value!r:.80}")
         elif token_ids is not None and len(value) != len(token_ids):
             problems.append(f"{at}: features.{name} has {len(value)} entries for {len(token_ids)} token ids")
-    score = features.get(FEATURE_SENTIMENT_SCORE)
-    if FEATURE_SENTIMENT_SCORE in features and not _is_number(score):
+        elif name == FEATURE_TERM_FREQUENCY and not all(0 <= v <= 1 for v in value):
+            # the range the service accepts (and the published corpora hold): scaled frequencies
+            problems.append(
+                f"{at}: features.{name} must hold scaled term frequencies in [0, 1], got {value!r:.80}"
+            )
+    score: Any = features.get(FEATURE_SENTIMENT_SCORE)
+    if FEATURE_SENTIMENT_SCORE in features and not (_is_number(score) and 0 <= score <= 1):
         problems.append(
-            f"{at}: features.{FEATURE_SENTIMENT_SCORE} must be a finite number, got {score!r:.80}"
+            f"{at}: features.{FEATURE_SENTIMENT_SCORE} must be a finite number in [0, 1], got {score!r:.80}"
         )
     length = features.get(FEATURE_RAW_LENGTH)
     if FEATURE_RAW_LENGTH in features and not _is_count(length):
