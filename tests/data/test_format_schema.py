@@ -274,3 +274,28 @@ def test_validate_warns_of_what_reads_but_will_surprise(tmp_path: Path) -> None:
     records[0]["utterances"][0]["label"] = "transferable"
     path.write_text("".join(json.dumps(r) + "\n" for r in records))
     assert validate_file(path).warnings == []
+
+
+def test_warnings_beside_problems_say_which_records_they_count(tmp_path: Path) -> None:
+    # Warnings are over the records that read: with a bad record beside them, each says so,
+    # or "none of the 1 labelled utterances" would hide the bad record's transfer.
+    path = tmp_path / "mixed.jsonl"
+    bad = {"id": "a", "utterances": [_utterance()], "satisfaction": "bogus"}
+    bad["utterances"][0]["label"] = "transferable"
+    path.write_text(json.dumps(bad) + "\n" + json.dumps({"id": "b", "utterances": [_utterance()]}) + "\n")
+    report = validate_file(path)
+    assert len(report.problems) == 1 and len(report.warnings) == 1
+    assert report.warnings[0].endswith("(of the 1 record(s) that read; the 1 with problems are not counted)")
+
+
+def test_a_byte_that_is_not_utf8_is_named_by_line_and_a_directory_as_such(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.jsonl"
+    good = json.dumps({"id": "a", "utterances": [_utterance()]})
+    path.write_bytes(
+        good.encode() + b"\n" + '{"id": "b", "utterances": [{"text": "caf\u00e9"}]}'.encode("latin-1")
+    )
+    report = validate_file(path)
+    assert report.problems == [
+        f"{path}:2: not UTF-8 text (byte 0xe9 at offset {len(good) + 41}); save the file as UTF-8"
+    ]
+    assert validate_file(tmp_path).problems == [f"{tmp_path}: is a directory, not a dialogue file"]

@@ -133,3 +133,14 @@ def test_degenerate_names_a_model_that_never_or_always_transfers() -> None:
     assert degenerate(preds, min(probs) - 1e-6) == "always_transfers"
     assert degenerate(preds, (min(probs) + max(probs)) / 2) is None
     assert degenerate([], 0.5) is None
+
+
+def test_a_degenerate_warning_at_a_chosen_threshold_does_not_offer_choosing_one() -> None:
+    from mhch.evaluation.evaluate import degenerate_warning
+
+    fresh = degenerate_warning("always_transfers", "the test split", 0.5, "runs/r")
+    assert "`mhch threshold runs/r --target f1`" in fresh
+    chosen = degenerate_warning("always_transfers", "the test split", 0.2, "runs/r", chosen=True)
+    assert (
+        "mhch threshold" not in chosen and "already chosen on validation data (RUN/threshold.json)" in chosen
+    )

@@ -236,3 +236,12 @@ def test_train_help_lists_every_text_option() -> None:
     assert result.exit_code == 0
     for name in TextOptions.model_fields:
         assert f"{name} (default " in result.output
+
+
+def test_a_misspelt_text_option_is_answered_with_the_key_meant() -> None:
+    from mhch.text.prepare import parse_text_options
+
+    with pytest.raises(ValueError, match=r"langauge: no such text option \(did you mean 'language'\?\)"):
+        parse_text_options({"langauge": "en"})
+    with pytest.raises(ValueError, match=r"zzz: no such text option \(the keys are language, lowercase"):
+        parse_text_options({"zzz": 1})

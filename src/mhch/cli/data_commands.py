@@ -231,6 +231,8 @@ def validate(
     path: Annotated[Path, typer.Argument(help="A .json or .jsonl dialogue file.")],
 ) -> None:
     """Check a dialogue file and name the line and field of every problem; exit 1 if there are any."""
+    if path.is_dir():
+        raise fail(f"{path}: is a directory; give one .json or .jsonl dialogue file")
     if not path.is_file():
         raise fail(f"{path}: no such file")
     report = _run(lambda: validate_file(path))

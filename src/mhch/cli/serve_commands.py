@@ -106,8 +106,10 @@ def serve(
         raise _fail(err) from None
     if kind in ("never_transfers", "always_transfers"):
         from mhch.evaluation.evaluate import degenerate_warning
+        from mhch.training.rundir import THRESHOLD
 
-        warn(degenerate_warning(kind, "the validation split", predictor.threshold, run))
+        chosen = threshold is None and (Path(run) / THRESHOLD).is_file()
+        warn(degenerate_warning(kind, "the validation split", predictor.threshold, run, chosen=chosen))
     _err.print(
         f"serving {predictor.model_name} from {run} on http://{host}:{port} "
         f"(threshold {predictor.threshold:.4g}; up to {predictor.max_batch} conversations per model step)",

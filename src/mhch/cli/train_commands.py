@@ -244,9 +244,8 @@ def train(
         )
         run_dir = out if out is not None else default_out_dir(config)
 
-        def say_where() -> None:  # the name carries a hash for any non-default setting: say where it went
-            if out is None:
-                _out.print(f"run directory: {run_dir}", highlight=False)
+        def say_where() -> None:  # first, so a user knows where to look (or resume) while it trains
+            _out.print(f"run directory: {run_dir}", highlight=False)
 
         from mhch.training.rundir import is_complete
 
@@ -315,7 +314,10 @@ def evaluate_command(
     except LIBRARY_ERRORS as err:
         raise _library_error(err) from None
     if kind is not None:
-        warn(degenerate_warning(kind, f"the {split} split", cut, run))
+        from mhch.training.rundir import THRESHOLD
+
+        chosen = threshold is None and (run / THRESHOLD).is_file()
+        warn(degenerate_warning(kind, f"the {split} split", cut, run, chosen=chosen))
     from mhch.data.batching import beyond_limit
 
     beyond = beyond_limit(dialogues, loaded.truncation.max_utterances)

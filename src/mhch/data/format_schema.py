@@ -198,8 +198,16 @@ class ValidationReport:
 
     @property
     def warnings(self) -> list[str]:
-        """What reads but will likely surprise: see :func:`dialogue_warnings`."""
-        return dialogue_warnings(self.read)
+        """What reads but will likely surprise: see :func:`dialogue_warnings`. Counted over the
+        records that read; where others have problems, each warning says so."""
+        warnings = dialogue_warnings(self.read)
+        skipped = self.records - self.dialogues
+        if skipped and warnings:
+            note = (
+                f" (of the {self.dialogues} record(s) that read; the {skipped} with problems are not counted)"
+            )
+            warnings = [w + note for w in warnings]
+        return warnings
 
     @property
     def format(self) -> str:

@@ -143,19 +143,33 @@ def degenerate(preds: Sequence[DialoguePrediction], threshold: float) -> Degener
 
 
 def degenerate_warning(
-    kind: str, where: str, threshold: float, run: Path | str | None = None, thresholdable: bool = True
+    kind: str,
+    where: str,
+    threshold: float,
+    run: Path | str | None = None,
+    thresholdable: bool = True,
+    chosen: bool = False,
 ) -> str:
     """The one-line warning the CLI prints for a degenerate model, pointing to the fix: a
-    threshold chosen on validation data, unless that holds no transfer (``thresholdable`` False)."""
+    threshold chosen on validation data, unless that holds no transfer (``thresholdable`` False)
+    or the threshold already is one (``chosen``: RUN/threshold.json)."""
     what = "no utterance" if kind == "never_transfers" else "every utterance"
     command = f"mhch threshold {run if run is not None else 'RUN'} --target f1"
-    fix = (
-        f"choose a threshold on validation data with `{command}`, or retrain with handoff_class_weight set "
-        "when transfers are rare"
-        if thresholdable
-        else "the validation part has no transferable utterance to choose a threshold on: label some "
-        "transfers (or add dialogues that have them) and retrain"
-    )
+    if chosen:
+        fix = (
+            "this threshold was already chosen on validation data (RUN/threshold.json), so the validation "
+            "part does not predict this one: retrain, with handoff_class_weight set when transfers are rare"
+        )
+    elif thresholdable:
+        fix = (
+            f"choose a threshold on validation data with `{command}`, or retrain with handoff_class_weight "
+            "set when transfers are rare"
+        )
+    else:
+        fix = (
+            "the validation part has no transferable utterance to choose a threshold on: label some "
+            "transfers (or add dialogues that have them) and retrain"
+        )
     return (
         f"warning: degenerate predictions: the model marks {what} transferable on {where} at threshold "
         f"{threshold:.4g} ({kind}); {fix}"

@@ -584,7 +584,11 @@ def build(config: ModelConfig, data: DataInfo) -> DAMI:
     if not isinstance(config, DamiConfig):
         raise TypeError(f"DAMI needs a DamiConfig, got {type(config).__name__}")
     if data.has_pos and data.pos_vocab_size > config.pos_dim:
-        raise ValueError(f"data has {data.pos_vocab_size} POS tags but DAMI's pos_dim is {config.pos_dim}")
+        raise ValueError(
+            f"data has {data.pos_vocab_size} POS tags (its largest tag id is {data.pos_vocab_size - 1}) but "
+            f"DAMI's pos_dim is {config.pos_dim}: give pos_dim={data.pos_vocab_size} or more as a model "
+            f"parameter, or tag ids below {config.pos_dim} (the jieba tag set Clothing and mhch use has 52)"
+        )
     return DAMI(config, vocab_size=data.vocab_size, embeddings=data.embeddings)
 
 

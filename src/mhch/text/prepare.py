@@ -26,6 +26,7 @@ they were built with. Utterances that already carry token ids are left as they a
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 from collections.abc import Collection, Iterable, Sequence
 from typing import Any, Literal, TypeVar
@@ -139,8 +140,18 @@ def parse_text_options(options: TextOptions | dict[str, Any] | None) -> TextOpti
     try:
         return TextOptions.model_validate(options or {})
     except ValidationError as err:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'text'}: {e['msg']}" for e in err.errors())
+        problems = "; ".join(_text_problem(e) for e in err.errors())
         raise ValueError(f"invalid text options: {problems}") from None
+
+
+def _text_problem(error: Any) -> str:
+    """One pydantic error as "key: message", with the key meant for a misspelt one."""
+    where = ".".join(map(str, error["loc"])) or "text"
+    if error["type"] != "extra_forbidden":
+        return f"{where}: {error['msg']}"
+    close = difflib.get_close_matches(where, list(TextOptions.model_fields), n=1)
+    hint = f"did you mean {close[0]!r}?" if close else f"the keys are {', '.join(TextOptions.model_fields)}"
+    return f"{where}: no such text option ({hint})"
 
 
 @dataclasses.dataclass(frozen=True)

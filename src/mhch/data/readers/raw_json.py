@@ -172,8 +172,14 @@ def read_dialogue_text(path: Path) -> str:
     """A dialogue file's text: UTF-8, with any byte-order mark (Excel, Windows editors) dropped."""
     try:
         text = path.read_text(encoding="utf-8-sig")
+    except IsADirectoryError:
+        raise DatasetError(f"{path}: is a directory, not a dialogue file") from None
     except UnicodeDecodeError as err:
-        raise DatasetError(f"{path}: not UTF-8 text ({err})") from None
+        line = err.object[: err.start].count(b"\n") + 1
+        raise DatasetError(
+            f"{path}:{line}: not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start}); "
+            "save the file as UTF-8"
+        ) from None
     if not text.strip():
         raise DatasetError(f"{path}: file is empty")
     return text
