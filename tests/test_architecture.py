@@ -22,6 +22,7 @@ LAYERS: dict[str, int] = {
     "serving": 6,
     "experiments": 6,
     "cli": 7,
+    "__main__": 8,  # python -m mhch: the command line's other door
     "api": 7,  # the Python API: the library's entry points for a program, as cli is for a shell
     "metrics": 7,  # mhch.metrics: the API's name for mhch.evaluation.metrics
 }

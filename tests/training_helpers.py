@@ -27,10 +27,11 @@ def make_dialogues(n: int, seed: int, dami_features: bool = False) -> list[Dialo
                 tokens.append(SIGNAL_TOKEN)
             features = {}
             if dami_features:
-                # tf encodes (dialogue, utterance, slot) so a test can tell whose row it is.
+                # tf encodes (dialogue, utterance, slot) so a test can tell whose row it is, in
+                # [0, 1] as a dialogue file must hold it (n < 1000)
                 features = {
-                    "tf": [round(i + t / 100 + k / 10000, 6) for k in range(len(tokens))],
-                    "sentiment_score": float(1000 + i + t / 100),
+                    "tf": [round((i + t / 100 + k / 10000) / 1000, 9) for k in range(len(tokens))],
+                    "sentiment_score": float(0.5 + (i + t / 100) / 2000),
                 }
             utterances.append(
                 Utterance(

@@ -146,7 +146,7 @@ def test_numpy_feature_values_are_written_as_plain_numbers(tmp_path: Path) -> No
 @pytest.mark.parametrize(
     ("feature", "value", "message"),
     [
-        ("sentiment_score", "high", r"sentiment_score must be a finite number in \[0, 1\], got .high."),
+        ("sentiment_score", "high", r"features.sentiment_score must be a finite number in \[0, 1\]"),
         # the ranges the service accepts: a training file must not hold what live input may not
         ("sentiment_score", 3, r"features.sentiment_score must be a finite number in \[0, 1\], got 3"),
         ("sentiment_score", -0.05, "features.sentiment_score must be a finite number in"),
