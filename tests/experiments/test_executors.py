@@ -161,8 +161,12 @@ def test_an_interrupted_grid_resumes_with_the_runs_not_complete(tmp_path: Path) 
 
 
 GRID_PROCESS = """
+import signal
 import sys
 from pathlib import Path
+# Ctrl-C's usual handler, as a shell's foreground command has it: a test suite started in the
+# background (`pytest &` in a script) passes SIGINT on ignored, and this tests mhch, not that.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path[:0] = {paths!r}
 from fake_workers import slow_train
 from mhch.experiments.executors import LocalExecutor, RunJob
