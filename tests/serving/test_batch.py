@@ -68,3 +68,26 @@ def test_a_file_is_checked_utterance_by_utterance_as_the_service_checks_a_reques
     assert not out.exists()
     good = {"id": "s", "utterances": [{"role": "customer", "token_ids": [2, 3], "features": features}]}
     assert predict_file(ids_run, _write(tmp_path / "good.jsonl", good), out).rows == 1
+
+
+def test_predict_notes_text_mostly_unknown_to_the_run_vocabulary(tiny_run: TinyRun, tmp_path: Path) -> None:
+    out = tmp_path / "rows.jsonl"
+    # Its own training text: every token is in the vocabulary (min_count 1), so no note.
+    own = [
+        {"id": d.id, "utterances": [{"role": u.role.value, "text": u.text} for u in d.utterances]}
+        for d in tiny_run.raw_split.train[:3]
+    ]
+    summary = predict_file(tiny_run.run, _write(tmp_path / "own.jsonl", *own), out)
+    assert summary.tokens > 0 and summary.unknown == 0 and summary.vocabulary_note() is None
+    # English text for a (mostly) Chinese vocabulary: 4 of its 5 words are unknown; the note says so.
+    english = {"id": "en", "utterances": [{"role": "customer", "text": "where is my parcel please"}]}
+    summary = predict_file(tiny_run.run, _write(tmp_path / "en.jsonl", english), out)
+    assert (summary.unknown, summary.tokens) == (4, 5)
+    assert "80% of the input's 5 tokens are not in the run's vocabulary" in (summary.vocabulary_note() or "")
+    # The line sits at UNKNOWN_SHARE_NOTE; a run without a vocabulary (token ids) counts nothing.
+    assert dataclasses.replace(summary, unknown=1, tokens=10).vocabulary_note() is None
+    assert dataclasses.replace(summary, unknown=2, tokens=10).vocabulary_note() is not None
+    ids_run = dataclasses.replace(tiny_run.run, vocab=None)
+    features = {"tf": [0.5, 0.25], "pos": [1, 2], "sentiment_score": 0.5}
+    unk = {"id": "u", "utterances": [{"role": "customer", "token_ids": [1, 1], "features": features}]}
+    assert predict_file(ids_run, _write(tmp_path / "ids.jsonl", unk), out).tokens == 0

@@ -170,6 +170,9 @@ def predict(
     note = summary.note()
     if note is not None:  # docs/design/general.md D1: no utterance is dropped without saying so
         _err.print(f"note: {note}", highlight=False, soft_wrap=True)
+    vocabulary_note = summary.vocabulary_note()
+    if vocabulary_note is not None:
+        _err.print(f"note: {vocabulary_note}", highlight=False, soft_wrap=True)
 
 
 @commands.command("threshold")

@@ -22,6 +22,7 @@ from mhch.data.schema import Dialogue, Utterance
 from mhch.models.base import MHCHModel, ModelOutput
 from mhch.serving.decisions import UtteranceDecision, decisions_at_last, decisions_from_output
 from mhch.serving.errors import ModelOutputError
+from mhch.text.vocab import UNK_ID
 
 if TYPE_CHECKING:
     from mhch.training.rundir import LoadedRun
@@ -229,17 +230,44 @@ def prepare_dialogues(run: LoadedRun, dialogues: Sequence[Dialogue], source: str
     return list(apply_text(checked, run.vocab, features=checker.required, sentiment_labels=False))
 
 
+# Notes a text share past this as unknown to the run's vocabulary. Measured with
+# benchmarks/unknown_share.py (docs/own-data.md "Text unlike the training data"): a vocabulary of
+# English service chats leaves ~2% of its own held-out tokens unknown, 7-14% of other English
+# domains' and all of Chinese text's.
+UNKNOWN_SHARE_NOTE = 0.10
+
+
+def unknown_tokens(dialogues: Sequence[Dialogue]) -> tuple[int, int]:
+    """(tokens mapped to the unknown id, all tokens) over the dialogues' token ids."""
+    ids = [i for d in dialogues for u in d.utterances for i in (u.token_ids or ())]
+    return sum(i == UNK_ID for i in ids), len(ids)
+
+
 @dataclass(frozen=True)
 class PredictSummary:
     """What ``mhch predict`` wrote: ``rows`` (one per input utterance), ``scored`` of them, and
     the dialogues past the model's slot count (``beyond``), which a causal model scored on
-    windows (``window`` = N) and any other model left unscored (``reason``)."""
+    windows (``window`` = N) and any other model left unscored (``reason``); for a raw-text run,
+    the input's ``tokens`` and how many of them its vocabulary left ``unknown``."""
 
     rows: int
     scored: int
     beyond: BeyondLimit
     window: int | None
     reason: str | None
+    unknown: int = 0
+    tokens: int = 0
+
+    def vocabulary_note(self) -> str | None:
+        """One line when much of the text is unknown to the run's vocabulary, or None."""
+        if not self.tokens or self.unknown / self.tokens <= UNKNOWN_SHARE_NOTE:
+            return None
+        return (
+            f"{100 * self.unknown / self.tokens:.0f}% of the input's {self.tokens} tokens are not in the "
+            "run's vocabulary (built on its training text), so the model reads them all as one unknown "
+            "word: is this text of another language or domain than the training data? Decisions on it "
+            "may be far worse than the run's test metrics"
+        )
 
     def note(self) -> str | None:
         """One line for the user about the utterances past the slot count, or None."""
@@ -284,10 +312,13 @@ def predict_file(
             handle.write(dumps_json(row) + "\n")
             rows += 1
             scored += row["scored"]
+    unknown, tokens = unknown_tokens(dialogues) if run.vocab is not None else (0, 0)
     return PredictSummary(
         rows=rows,
         scored=scored,
         beyond=beyond_limit(dialogues, truncation.max_utterances),
         window=window_size(run.model, truncation),
         reason=reason,
+        unknown=unknown,
+        tokens=tokens,
     )
