@@ -9,7 +9,7 @@ from typing import Any
 
 import httpx
 import pytest
-from serving_helpers import LiveServer, TinyRun
+from serving_helpers import FIXTURE, LiveServer, TinyRun
 
 from mhch.serving.app import ServiceLimits, create_app
 from mhch.serving.predictor import HandoffPredictor, predict_dialogues
@@ -462,6 +462,11 @@ def test_a_line_of_a_dialogue_file_scores_as_it_stands(
     assert r.json()["decisions"][0]["role"] == raw.utterances[0].role.value  # answered in lower case
     record["utterances"][0]["lable"] = "normal"  # a typo is still refused
     assert client.post("/score", json=record).status_code == 422
+    # A record of the published RSSN schema is refused for its keys (docs/serving.md): predict
+    # reads such files, the service takes mhch dialogues only.
+    rssn = json.loads(FIXTURE.read_text(encoding="utf-8").splitlines()[0])
+    refused = client.post("/score", json=rssn)
+    assert refused.status_code == 422 and "session" in refused.text and "utterances" in refused.text
 
 
 def test_a_409_says_how_to_get_back_in_step(service: tuple[httpx.Client, HandoffPredictor]) -> None:
