@@ -78,6 +78,13 @@ def test_predict_accepts_every_dialogue_form_and_stream_agrees(run_dir: Path) ->
     live.close()
 
 
+def test_predict_warns_when_the_text_is_mostly_unknown_to_the_run(run_dir: Path) -> None:
+    predictor = mhch.load(run_dir)
+    english = [{"id": "en", "utterances": [{"role": "customer", "text": "where is my parcel please"}]}]
+    with pytest.warns(UserWarning, match=r"% of the input's 5 tokens are not in the run's vocabulary"):
+        predictor.predict(english)
+
+
 def test_bad_input_gets_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
     predictor = mhch.load(run_dir)
     with pytest.raises(TypeError, match=r"dialogues\[0\]: got a str; .*json.loads\(line\)"):

@@ -167,11 +167,22 @@ class Predictor:
         """One list of decisions per dialogue, one decision per utterance (the rows of
         ``mhch predict``). A causal model scores every utterance, past its slot count on a
         sliding window (docs/design/general.md D1); any other model's utterances past the slot
-        count have ``"scored": False`` and a ``reason``."""
-        from mhch.serving.batch import predict_dialogues, prediction_rows, prepare_dialogues, unscored_reason
+        count have ``"scored": False`` and a ``reason``. Warns (UserWarning) when much of the
+        text is unknown to a raw-text run's vocabulary, as ``mhch predict`` notes it."""
+        from mhch.serving.batch import (
+            predict_dialogues,
+            prediction_rows,
+            prepare_dialogues,
+            unknown_note,
+            unknown_tokens,
+            unscored_reason,
+        )
 
         given = [_as_dialogue(d, i) for i, d in enumerate(_dialogue_list(dialogues))]
         prepared = prepare_dialogues(self.run, given, "dialogues")
+        note = unknown_note(*unknown_tokens(prepared)) if self.run.vocab is not None else None
+        if note is not None:  # as `mhch predict` notes it
+            warnings.warn(note, UserWarning, stacklevel=2)
         model, truncation = self.run.model, self.run.model.truncation
         decisions = predict_dialogues(model, prepared, truncation, self.threshold, batch_size)
         reason = unscored_reason(model, truncation)

@@ -243,6 +243,18 @@ def unknown_tokens(dialogues: Sequence[Dialogue]) -> tuple[int, int]:
     return sum(i == UNK_ID for i in ids), len(ids)
 
 
+def unknown_note(unknown: int, tokens: int) -> str | None:
+    """One line when more than UNKNOWN_SHARE_NOTE of the tokens are unknown, or None."""
+    if not tokens or unknown / tokens <= UNKNOWN_SHARE_NOTE:
+        return None
+    return (
+        f"{100 * unknown / tokens:.0f}% of the input's {tokens} tokens are not in the run's vocabulary "
+        "(built on its training text), so the model reads them all as one unknown word: is this text "
+        "of another language or domain than the training data? Decisions on it may be far worse than "
+        "the run's test metrics"
+    )
+
+
 @dataclass(frozen=True)
 class PredictSummary:
     """What ``mhch predict`` wrote: ``rows`` (one per input utterance), ``scored`` of them, and
@@ -260,14 +272,7 @@ class PredictSummary:
 
     def vocabulary_note(self) -> str | None:
         """One line when much of the text is unknown to the run's vocabulary, or None."""
-        if not self.tokens or self.unknown / self.tokens <= UNKNOWN_SHARE_NOTE:
-            return None
-        return (
-            f"{100 * self.unknown / self.tokens:.0f}% of the input's {self.tokens} tokens are not in the "
-            "run's vocabulary (built on its training text), so the model reads them all as one unknown "
-            "word: is this text of another language or domain than the training data? Decisions on it "
-            "may be far worse than the run's test metrics"
-        )
+        return unknown_note(self.unknown, self.tokens)
 
     def note(self) -> str | None:
         """One line for the user about the utterances past the slot count, or None."""
