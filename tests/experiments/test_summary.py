@@ -396,6 +396,9 @@ def test_a_step_is_tested_against_its_reference_when_a_sibling_setting_lengthens
     f1_rows = [row.split(" | ") for row in lines if " | f1 | " in row]
     assert len(f1_rows) == 1, lines  # the batch-5 row has no batch-5 reference, so it is not tested
     assert "batch_size=16" in f1_rows[0][3] and f1_rows[0][5] == "+5.5"
+    # ... and is named, not dropped unseen
+    assert lines[-1].startswith("note: not tested, no setting on the same model on makeup2 / word2vec")
+    assert "batch_size=5" in lines[-1] and "batch_size=16" not in lines[-1]
 
 
 def test_each_step_is_tested_against_a_control_that_differs_in_one_more_field(
@@ -604,3 +607,17 @@ def test_a_reference_without_an_embedding_table_pairs_across_vectors_labels(
     assert any("tested against logreg on makeup2 / dataset, which has no embedding table" in x for x in lines)
     lines = summarise.summary_lines([str(tmp_path)], reference="dami")
     assert not any(line.startswith(f"| makeup2 | random | rssn | {FAKE} | f1 |") for line in lines), lines
+
+
+def test_welch_compares_runs_at_the_folds_both_have(summarise: ModuleType, tmp_path: Path) -> None:
+    """A fold-0 row against a reference over two folds: Welch tested fold 0's runs against the
+    mean of both folds, so a fold-1 shift in the reference read as a difference of the row."""
+    for seed in (0, 1, 2):
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.50 + seed / 100})
+        write_run(tmp_path, "rssn", "makeup2", seed, {"f1": 0.30 + seed / 100}, fold=1)
+        write_run(tmp_path, "dami", "makeup2", seed, {"f1": 0.50 + seed / 100 + (0.01 if seed else 0)})
+    lines = summarise.summary_lines([str(tmp_path)], reference="rssn")
+    (row,) = [line.split(" | ") for line in lines if " | dami | " in line and " | f1 | " in line]
+    assert row[5] == "+0.7" and row[6].endswith("(3)")
+    # fold 0 only: 0.50, 0.52, 0.53 against 0.50, 0.51, 0.52 (p ~ 0.6), not against folds 0-1 (p < 0.05)
+    assert float(row[7].strip(" |")) > 0.3

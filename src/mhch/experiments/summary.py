@@ -313,16 +313,21 @@ def _test_rows(
     gap: bool = False,
     metrics: tuple[str, ...] = TESTED,
 ) -> list[str]:
-    """One row per metric: mean difference, paired (by fold and seed) and Welch p of runs against ref;
+    """One row per metric: mean difference, paired (by fold and seed) and Welch p (every run of
+    both at the folds both have) of runs against ref;
     with ``gap``, also the paper's number for the model and the share of ref's gap to it the
     difference closes (over the shared runs)."""
     data, vectors, model, params = key
     shared = sorted(set(runs) & set(ref))
+    # Welch over every run of both, but only at the folds both have: a 1-fold row against a
+    # 5-fold reference would otherwise test fold 0 against the mean of five folds.
+    folds = {f for f, _ in runs} & {f for f, _ in ref}
+    runs_at, ref_at = ([m for (f, _), m in group.items() if f in folds] for group in (runs, ref))
     lines = []
     for metric in metrics:
         diff, paired, _ = _paired(runs, ref, metric)
         b = [ref[k][metric] for k in shared]
-        welch = _welch([m[metric] for m in runs.values()], [m[metric] for m in ref.values()])
+        welch = _welch([m[metric] for m in runs_at], [m[metric] for m in ref_at])
         line = (
             f"| {data} | {vectors} | {model} | {params} | {metric} | {diff:+.1f} | "
             f"{_p(paired)} ({len(shared)}) | {_p(welch)} |"
@@ -605,17 +610,21 @@ def setting_tests(
         against += f" with {field}={json.dumps(value)}"
     lines = _test_header(against, gap=True)
     notes: dict[str, None] = {}
+    untested: list[str] = []  # rows without a reference: named, so none drops out unseen
     for key, runs in sorted(groups.items()):
-        d, v, model, _params = key
+        d, v, model, params = key
         if (d, v) == (data, vectors) and reference_with is None:
             continue
         candidates = [k for k in groups if k[:3] == (data, vectors, model)]
         if reference_with is not None:
             candidates = [k for k in candidates if (configs or {}).get(k, {}).get(field) == value]
         ref_key = _reference_of(key, candidates, fields, free)
-        ref = None if ref_key is None or ref_key == key else groups[ref_key]
-        if ref is None:
+        if ref_key is None:
+            untested.append(f"{model} ({params}) on {d} / {v}")
             continue
+        if ref_key == key:  # the reference row itself
+            continue
+        ref = groups[ref_key]
         if len(runs) >= 2 and len(ref) >= 2:
             lines += _test_rows(key, runs, ref, gap=True, metrics=metrics)
         else:
@@ -623,6 +632,10 @@ def setting_tests(
     if len(lines) == 2 and not notes:
         note = f"note: no setting here has a reference on {against} (every other field equal)"
         return [note + " to be tested against"]
+    if untested:
+        notes[
+            f"note: not tested, no setting on {against} (every other field equal): " + "; ".join(untested)
+        ] = None
     return lines + (["", *notes] if notes else [])
 
 
