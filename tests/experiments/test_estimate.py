@@ -82,12 +82,16 @@ def test_complete_runs_in_the_output_directory_set_the_cost_of_their_setting(
     assert a.seconds == pytest.approx(a.epochs * a.steps_per_epoch * 0.3 + 4.0)
     assert b.seconds == pytest.approx(a.seconds)  # another mode: the same model's runs
     assert c.seconds == pytest.approx(c.epochs * c.steps_per_epoch * 1.0 + 60.0 + 4.0)
-    assert "measured by complete runs" in estimate.source
+    # every setting measured: no "for the others" pointing at settings that do not exist
+    assert estimate.source.startswith("measured by complete runs") and "others" not in estimate.source
     assert any("the same model, params, data, batch and extra data" in n for n in estimate.notes)
     assert any("the same model, data, batch and extra data" in n for n in estimate.notes)
     # a setting no run has measured falls back as before
     logreg = GridRun(name="d", config=RunConfig(model="logreg", data=str(tiny_jsonl), epochs=1))
     assert estimate_grid([logreg], 1, calibrated=False, measured=measured).source.startswith("table")
+    mixed = estimate_grid([todo[0], logreg], 1, calibrated=False, measured=measured).source
+    assert mixed.startswith("measured by complete runs in the output directory for 1 setting(s)")
+    assert mixed.endswith("for the others")
 
 
 def test_runs_on_this_cpu_price_the_grid_where_there_are_some(tiny_jsonl: Path, tmp_path: Path) -> None:

@@ -9,13 +9,13 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from mhch.cli.output import EXIT_INTERRUPTED, EXIT_RUNS_FAILED, fail
+from mhch.cli.output import EXIT_INTERRUPTED, EXIT_RUNS_FAILED, fail, table_width
 
 # Merged into the `mhch` app by mhch.cli.main.
 commands = typer.Typer()
 
 _err = Console(stderr=True, soft_wrap=True)
-_out = Console(soft_wrap=True)
+_out = Console(soft_wrap=True, width=table_width())
 
 
 def _figures(n: int) -> str:

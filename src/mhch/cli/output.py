@@ -6,6 +6,9 @@ stderr and exits with EXIT_LIBRARY_ERROR, whichever command it was.
 
 from __future__ import annotations
 
+import os
+import sys
+
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -15,6 +18,17 @@ EXIT_LIBRARY_ERROR = 2  # bad arguments or data, or any other error the library 
 EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT); the command can be rerun to resume
 
 _stderr = Console(stderr=True)
+
+# Rich draws a table 80 columns wide when stdout is not a terminal (a log, a pipe), cutting the
+# dry run's columns to "com…"; a log has room for the whole table. COLUMNS still wins.
+LOG_WIDTH = 160
+
+
+def table_width() -> int | None:
+    """The width to draw tables at: the terminal's (None) or, for a log or pipe, LOG_WIDTH."""
+    if os.environ.get("COLUMNS") or sys.stdout.isatty():
+        return None
+    return LOG_WIDTH
 
 
 def fail(message: str) -> typer.Exit:

@@ -426,7 +426,7 @@ def estimate_grid(
     unpriced: list[str] = []
     word2vec_noted: set[tuple[object, ...]] = set()
     out: list[RunEstimate] = []
-    from_runs = 0
+    from_runs = otherwise = 0  # settings priced by complete runs / by calibration or the table
     for run in runs:
         config = run.config.resolved()
         size_key = (split_key(config), vectors_key(config))
@@ -453,6 +453,7 @@ def estimate_grid(
                 f"started {found.machine} ({found.cost.step_seconds:.2f} s per step{mlm}{elsewhere})"
             )
         if key not in costs:
+            otherwise += 1
             if calibrated:
                 costs[key], sizes[size_key] = calibrate(config, prepared=prepared)
             else:
@@ -492,8 +493,9 @@ def estimate_grid(
         "(rough; too high for smaller dimensions)"
     )
     if from_runs:
-        source = (
+        measured_note = (
             f"measured by complete runs in the output directory for {from_runs} setting(s) (their "
-            f"wall time, so the load they ran under); {source} for the others"
+            "wall time, so the load they ran under)"
         )
+        source = f"{measured_note}; {source} for the others" if otherwise else measured_note
     return GridEstimate(runs=out, jobs=jobs, source=source, notes=notes, unpriced=sorted(set(unpriced)))
