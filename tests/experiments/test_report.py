@@ -191,8 +191,16 @@ def test_a_broken_run_directory_is_reported_not_fatal(tmp_path: Path) -> None:
     loaded = load_runs(out)
     assert len(loaded.records) == 1
     assert loaded.problems and broken.name in loaded.problems[0]
-    report = build_report(out).path.read_text(encoding="utf-8")
+    result = build_report(out)
+    report = result.path.read_text(encoding="utf-8")
     assert f"warning: {broken.name}: unreadable run directory" in report
+    assert result.problems == loaded.problems  # for the command to print on stderr, not only in the file
+    from typer.testing import CliRunner
+
+    from mhch.cli.main import app
+
+    printed = CliRunner().invoke(app, ["report", str(out)])
+    assert printed.exit_code == 0 and f"warning: {broken.name}: unreadable run directory" in printed.output
 
 
 def test_a_directory_without_runs_is_a_report_error(tmp_path: Path) -> None:

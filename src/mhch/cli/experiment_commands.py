@@ -173,6 +173,8 @@ def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output direc
     _out.print(f"report: {result.path} ({result.n_runs} runs, {_figures(len(result.figures))})")
     if result.n_incomplete:
         _out.print(f"{result.n_incomplete} incomplete run(s) left out", highlight=False)
+    for problem in result.problems:  # report.md lists them too, but a shell should not miss them
+        _err.print(f"[yellow]warning:[/] {escape(problem)}", highlight=False)
 
 
 @commands.command("summarise")

@@ -94,6 +94,7 @@ class ReportResult:
     figures: list[Path]
     n_runs: int
     n_incomplete: int
+    problems: list[str]  # runs left out as unreadable (a corrupt metrics.json), as report.md lists them
 
 
 def figure_slug(text: str) -> str:
@@ -130,7 +131,11 @@ def build_report(out_dir: Path) -> ReportResult:
     path = out_dir / REPORT_FILE
     _write_report(path, "\n".join(lines))
     return ReportResult(
-        path=path, figures=written, n_runs=len(loaded.records), n_incomplete=len(loaded.incomplete)
+        path=path,
+        figures=written,
+        n_runs=len(loaded.records),
+        n_incomplete=len(loaded.incomplete),
+        problems=list(loaded.problems),
     )
 
 
