@@ -189,3 +189,25 @@ def test_records_resume_a_grid_on_a_fresh_output_directory(tmp_path: Path) -> No
     none = runner.invoke(app, ["records", str(tmp_path / "a"), str(tmp_path / "c"), "--grid", str(other)])
     assert "copied 0 run(s)" in none.output, none.output  # another grid's runs stay behind
     assert "1 of the grid's runs are not under" in none.output
+
+
+@pytest.mark.parametrize(
+    ("content", "why"),
+    [('{"f1": 0.4', "not valid JSON"), ('{"f1": 0.4}', "no selected_epoch"), ("[1, 2]", "holds a list")],
+)
+def test_a_damaged_metrics_file_is_named_not_counted_as_in_flight(
+    tmp_path: Path, content: str, why: str
+) -> None:
+    out = _grid_out(tmp_path)
+    run = sorted(p for p in (out / "runs").iterdir() if is_complete(p))[0]
+    (run / "metrics.json").write_text(content, encoding="utf-8")
+    plan = plan_copy(out, tmp_path / "docs")
+    assert len(plan.copy) == 1 and len(plan.incomplete) == 1  # the in-flight one
+    assert (
+        len(plan.damaged) == 1
+        and plan.damaged[0].startswith(f"{run.name}: metrics.json")
+        and why in plan.damaged[0]
+    )
+    result = CliRunner().invoke(app, ["records", str(out), str(tmp_path / "docs")])
+    assert result.exit_code == 0, result.output
+    assert f"warning: {run.name}: metrics.json" in result.stderr and "1 incomplete run(s)" in result.stderr

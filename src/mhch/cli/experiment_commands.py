@@ -309,6 +309,8 @@ def records(
     )
     if plan.incomplete:
         _err.print(f"note: {len(plan.incomplete)} incomplete run(s) left out", highlight=False)
+    for line in plan.damaged:
+        _err.print(f"warning: {escape(line)}; left out", highlight=False)
     if plan.absent:
         where = src / RUNS_DIR
         _err.print(f"note: {len(plan.absent)} of the grid's runs are not under {where}", highlight=False)

@@ -17,6 +17,7 @@ lock, so no stale weights sit beside the copied metrics. Every file is written a
 
 from __future__ import annotations
 
+import json
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,13 +54,28 @@ class ArchiveError(ValueError):
 class CopyPlan:
     copy: list[str] = field(default_factory=list)  # run names to write at the destination
     present: list[str] = field(default_factory=list)  # complete there with the same records
-    incomplete: list[str] = field(default_factory=list)  # not complete at the source: left out
+    incomplete: list[str] = field(default_factory=list)  # no metrics.json at the source (in flight): left out
+    damaged: list[str] = field(default_factory=list)  # "RUN: why": a metrics.json that is no finished run's
     absent: list[str] = field(default_factory=list)  # asked for by name, not under the source
     records: dict[str, dict[str, bytes]] = field(default_factory=dict, repr=False)  # run -> file -> bytes
 
 
 def _records(run_dir: Path) -> dict[str, bytes]:
     return {name: (run_dir / name).read_bytes() for name in RECORD_FILES if (run_dir / name).is_file()}
+
+
+def _metrics_problem(path: Path) -> str:
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        return f"{METRICS} cannot be read ({err.strerror or err})"
+    except ValueError as err:
+        return f"{METRICS} is not valid JSON ({err})"
+    return (
+        f"{METRICS} has no selected_epoch, so it is not a finished run's metrics"
+        if isinstance(metrics, dict)
+        else f"{METRICS} holds a {type(metrics).__name__}, not an object of metrics"
+    )
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -96,7 +112,10 @@ def plan_copy(src: Path, dest: Path, *, names: Collection[str] | None = None) ->
             continue
         seen.add(run_dir.name)
         if not is_complete(run_dir):
-            plan.incomplete.append(run_dir.name)
+            if (run_dir / METRICS).exists():  # training writes it last and atomically: not a killed run
+                plan.damaged.append(f"{run_dir.name}: {_metrics_problem(run_dir / METRICS)}")
+            else:
+                plan.incomplete.append(run_dir.name)
             continue
         missing = [name for name in REQUIRED_FILES if not (run_dir / name).is_file()]
         if missing:
