@@ -61,6 +61,12 @@ def test_report_command(grid_out: Path, tmp_path: Path) -> None:
     assert inside.exit_code == 2 and f"`mhch report {grid_out}`" in inside.output
     one = runner.invoke(app, ["report", str(next(runs.iterdir()))])
     assert one.exit_code == 2 and "is one run directory" in one.output
+    elsewhere = runner.invoke(app, ["report", str(grid_out), "--out", str(tmp_path / "rebuilt")])
+    assert elsewhere.exit_code == 0, elsewhere.output
+    assert f"report: {tmp_path / 'rebuilt' / 'report.md'} (15 runs, 3 figures)" in " ".join(
+        elsewhere.output.split()
+    )
+    assert built.path.read_text(encoding="utf-8") == before  # the records folder's own report untouched
 
 
 def test_dry_run_shows_each_setting_by_its_run_directory_hash(tmp_path: Path) -> None:

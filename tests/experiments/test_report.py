@@ -379,3 +379,22 @@ def test_a_grid_rerun_at_other_epochs_pairs_each_cem_setting_with_its_own(tmp_pa
     titles = {line for line in report.splitlines() if line.startswith("Two-sided t-tests, RSSN")}
     assert len(titles) == 2, titles  # 2 epochs with 2, 3 with 3 (before: all 4 crossings)
     assert all(len(set(re.findall(r"\[(\w{8})\]", t))) == 1 for t in titles), titles  # one setting a side
+
+
+def test_a_report_written_elsewhere_leaves_the_records_folder_untouched(
+    grid_out: Path, tmp_path: Path
+) -> None:
+    before = sorted(p.relative_to(grid_out) for p in grid_out.rglob("*"))
+    dest = tmp_path / "report"
+    result = build_report(grid_out, dest)
+    assert sorted(p.relative_to(grid_out) for p in grid_out.rglob("*")) == before
+    assert result.path == dest / "report.md" and all(p.parent == dest for p in result.figures)
+    text = result.path.read_text(encoding="utf-8")
+    assert f"under `{grid_out / 'runs'}/`" in text and f"`mhch report {grid_out} --out DIR`" in text
+    for path in result.figures:
+        assert f"]({path.name})" in text  # the links resolve beside report.md
+    with pytest.raises(ReportError, match="would read as a run directory"):
+        build_report(grid_out, grid_out / "runs" / "report")
+    (tmp_path / "file").write_text("x", encoding="utf-8")
+    with pytest.raises(ReportError, match="a file is in the way"):
+        build_report(grid_out, tmp_path / "file")

@@ -162,12 +162,19 @@ def reproduce(
 
 
 @commands.command("report")
-def report(out: Path = typer.Argument(..., help="A `mhch reproduce` output directory.")) -> None:
+def report(
+    out: Path = typer.Argument(
+        ..., help="A `mhch reproduce` output directory, or a folder of committed records."
+    ),
+    dest: Path | None = typer.Option(
+        None, "--out", help="Folder for report.md and the figures [default: OUT itself]."
+    ),
+) -> None:
     """Rebuild report.md and the figures from the run directories under OUT/runs/ (no training)."""
     from mhch.experiments.report import build_report
 
     try:
-        result = build_report(out)
+        result = build_report(out, dest)
     except (ValueError, OSError) as err:
         raise fail(str(err)) from None
     _out.print(f"report: {result.path} ({result.n_runs} runs, {_figures(len(result.figures))})")

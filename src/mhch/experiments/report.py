@@ -1,7 +1,7 @@
 """Rebuild the reproduction report from run directories alone.
 
 Reads OUT/runs/*/{config.json, meta.json, metrics.json} (:mod:`mhch.experiments.records`)
-and writes OUT/report.md (tables from :mod:`mhch.experiments.tables`) plus PNG figures:
+and writes OUT/report.md (or DEST/report.md) (tables from :mod:`mhch.experiments.tables`) plus PNG figures:
 
 - Table 1 (Clothing | Makeup1), Table 3 (Clothes | Makeup2): F1, Mac.F1, GT-I/II/III as
   mean +- standard deviation over folds and seeds, the paper's number on the next row;
@@ -110,25 +110,34 @@ def _write_report(path: Path, text: str) -> None:
         os.chmod(tmp, figures.FILE_MODE)  # the temp file is readable by its owner only
 
 
-def build_report(out_dir: Path) -> ReportResult:
-    """Write OUT/report.md and the figures from the run directories under OUT/runs/."""
+def build_report(out_dir: Path, dest: Path | None = None) -> ReportResult:
+    """Write report.md and the figures from the run directories under OUT/runs/, into ``dest``
+    (OUT itself by default; another folder leaves a committed records folder untouched)."""
     out_dir = Path(out_dir)
+    dest = out_dir if dest is None else Path(dest)
+    runs = (out_dir / RUNS_DIR).resolve()
+    if dest.resolve() == runs or runs in dest.resolve().parents:
+        raise ReportError(f"{dest}: inside {out_dir / RUNS_DIR}, where it would read as a run directory")
     loaded = load_runs(out_dir)
+    try:
+        dest.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ReportError(f"{dest}: a file is in the way of the report's folder") from None
     groups = main_groups(loaded.records)
     written: list[Path] = []
     lines = [
-        *_header(loaded, groups),
+        *_header(loaded, groups, None if dest == out_dir else out_dir),
         *_accuracy_section(TABLE1, groups),
         *_accuracy_section(TABLE3, groups),
         *_variant_tests(groups),
         *_table4_section(groups),
-        *_fig4_section(groups, out_dir, written),
-        *_fig3_section(loaded.records, out_dir, written),
+        *_fig4_section(groups, dest, written),
+        *_fig3_section(loaded.records, dest, written),
         *_other_section(groups),
         *["## Training settings", "", *settings_table(groups), ""],
         *["## All runs", "", *runs_table(loaded.records), ""],
     ]
-    path = out_dir / REPORT_FILE
+    path = dest / REPORT_FILE
     _write_report(path, "\n".join(lines))
     return ReportResult(
         path=path,
@@ -143,12 +152,14 @@ def build_report(out_dir: Path) -> ReportResult:
 # Sections: each returns its lines, ending with a blank one
 
 
-def _header(loaded: LoadedRuns, groups: Sequence[Group]) -> list[str]:
+def _header(loaded: LoadedRuns, groups: Sequence[Group], source: Path | None) -> list[str]:
+    """``source`` is the folder read, where the report is written elsewhere (``--out``)."""
     lines = ["# mhch reproduction report", ""]
+    where, rebuild = (RUNS_DIR, "DIR") if source is None else (source / RUNS_DIR, f"{source} --out DIR")
     lines.append(
-        f"Built from the {len(loaded.records)} complete run(s) under `{RUNS_DIR}/`"
+        f"Built from the {len(loaded.records)} complete run(s) under `{where}/`"
         + (f"; {len(loaded.incomplete)} incomplete run(s) are left out" if loaded.incomplete else "")
-        + ". Rebuild with `mhch report DIR`."
+        + f". Rebuild with `mhch report {rebuild}`."
     )
     lines += [f"- warning: {problem}" for problem in loaded.problems]
     return [*lines, "", *_protocol_notes(groups), ""]
