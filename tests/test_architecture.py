@@ -12,6 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "mhch"
 LAYERS: dict[str, int] = {
     "": 0,  # the mhch package itself (its version)
     "atomic": 0,
+    "validation": 0,  # pydantic errors as messages
     "data": 1,
     "models": 2,
     "text": 2,

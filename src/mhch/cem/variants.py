@@ -27,6 +27,7 @@ from mhch.cem.config import CEMConfig
 from mhch.cem.module import CEM
 from mhch.models import dami, rssn  # the backbones: importing them registers "dami" and "rssn"
 from mhch.models.registry import DataInfo, ModelConfig, ModelSpec, TrainingDefaults, get_spec, register
+from mhch.validation import describe_errors
 
 
 class CEMRSSNUConfig(CEMConfig):
@@ -69,9 +70,7 @@ def _backbone_config(name: str, backbone: str, config: CEMConfig) -> ModelConfig
     try:
         return spec.config_cls.model_validate(params)
     except ValidationError as err:
-        problems = "; ".join(
-            f"{'.'.join(str(part) for part in e['loc']) or 'config'}: {e['msg']}" for e in err.errors()
-        )
+        problems = describe_errors(err.errors(), unnamed="config")
         raise ValueError(f"{name}: invalid backbone parameters for {backbone!r}: {problems}") from None
 
 

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from mhch.atomic import dumps_json
 from mhch.cli.output import EXIT_INTERRUPTED, fail, warn
+from mhch.validation import describe_errors
 
 if TYPE_CHECKING:
     from mhch.training.config import RunConfig
@@ -47,10 +48,7 @@ _out = Console()
 
 def _library_error(err: BaseException) -> typer.Exit:
     if isinstance(err, ValidationError):
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in err.errors()
-        )
-        return fail(f"invalid {err.title}: {problems}")
+        return fail(f"invalid {err.title}: {describe_errors(err.errors(), unnamed='value')}")
     if isinstance(err, KeyError) and err.args:
         return fail(str(err.args[0]))
     text = str(err).strip().splitlines()

@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from mhch.training.config import RunConfig
 from mhch.training.identity import run_id
+from mhch.validation import describe_errors
 
 PROFILES: tuple[str, ...] = ("quick", "paper")
 
@@ -216,7 +217,7 @@ class GridSpec(_Strict):
         except ValidationError as err:
             options = {"datasets": "--data", "models": "--models", "folds": "--folds", "seeds": "--seeds"}
             given = ", ".join(f"{options[axis]} {','.join(map(str, v))}" for axis, v in update.items())
-            raise GridError(f"{self.source} with {given}: {_describe(err)}") from None
+            raise GridError(f"{self.source} with {given}: {describe_errors(err.errors())}") from None
         narrowed = self.model_copy(update={"grid": grid})
         narrowed._declared = self.declared_datasets
         return narrowed
@@ -224,14 +225,6 @@ class GridSpec(_Strict):
     @property
     def declared_datasets(self) -> list[str]:
         return list(self._declared if self._declared is not None else self.grid.datasets)
-
-
-def _describe(err: ValidationError) -> str:
-    parts = []
-    for e in err.errors():
-        where = ".".join(str(p) for p in e["loc"])
-        parts.append(f"{where}: {e['msg']}" if where else e["msg"])
-    return "; ".join(parts)
 
 
 def parse_grid(text: str, source: str = "<grid>") -> GridSpec:
@@ -242,7 +235,7 @@ def parse_grid(text: str, source: str = "<grid>") -> GridSpec:
     try:
         return GridSpec.model_validate({**raw, "source": source})
     except ValidationError as err:
-        raise GridError(f"{source}: {_describe(err)}") from None
+        raise GridError(f"{source}: {describe_errors(err.errors())}") from None
 
 
 def load_grid(path: Path | str) -> GridSpec:
@@ -368,7 +361,7 @@ def _make_config(
             **(spec.overrides | spec.model_overrides.get(model, {})),
         )
     except ValidationError as err:
-        raise GridError(f"{spec.source}: run {model} on {data}: {_describe(err)}") from None
+        raise GridError(f"{spec.source}: run {model} on {data}: {describe_errors(err.errors())}") from None
     from mhch.training.extra_train import check_extra_data  # imports the data layer
 
     try:  # before anything runs, not at the start of the run that names them
@@ -406,7 +399,7 @@ def _check_models(spec: GridSpec) -> None:
         try:
             config_cls.model_validate(params)
         except ValidationError as err:
-            raise GridError(f"{spec.source}: params.{model}: {_describe(err)}") from None
+            raise GridError(f"{spec.source}: params.{model}: {describe_errors(err.errors())}") from None
         if sweep is None or sweep.model != model:
             continue
         for i, value in enumerate(sweep.values):  # every value, not the first: each is a run
@@ -414,7 +407,7 @@ def _check_models(spec: GridSpec) -> None:
                 config_cls.model_validate(params | {sweep.param: value})
             except ValidationError as err:
                 where = f"sweep.values[{i}] = {value!r} ({sweep.param} of {model})"
-                raise GridError(f"{spec.source}: {where}: {_describe(err)}") from None
+                raise GridError(f"{spec.source}: {where}: {describe_errors(err.errors())}") from None
 
 
 def expand(

@@ -59,6 +59,7 @@ from mhch.serving.schemas import (
     UtteranceDecisionOut,
     UtteranceIn,
 )
+from mhch.validation import error_location, error_message
 
 log = logging.getLogger("mhch.serving")
 
@@ -261,8 +262,8 @@ def _validation_message(err: RequestValidationError) -> str:
             reason = (e.get("ctx") or {}).get("error")
             parts.append(f"body: not valid JSON{at}" + (f" ({reason})" if reason else ""))
             continue
-        loc = ".".join(str(x) for x in where if x not in ("body", "path"))
-        message = f"{loc or 'body'}: {e.get('msg', 'invalid')}"
+        loc = error_location(e, skip=("body", "path"))
+        message = f"{loc or 'body'}: {error_message(e)}"
         if not loc and isinstance(e.get("input"), str | bytes):  # a JSON body sent as form or text
             message += " (send the JSON with the header Content-Type: application/json)"
         parts.append(message)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -51,6 +51,7 @@ from mhch.text.sentiment import (
 )
 from mhch.text.tokenize import detect_language, tokenize, tokenize_with_pos
 from mhch.text.vocab import Vocabulary
+from mhch.validation import describe_errors, error_location
 
 FeatureName = Literal["tf", "pos", "sentiment_score"]
 ALL_FEATURES: tuple[FeatureName, ...] = ("tf", "pos", "sentiment_score")
@@ -140,15 +141,15 @@ def parse_text_options(options: TextOptions | dict[str, Any] | None) -> TextOpti
     try:
         return TextOptions.model_validate(options or {})
     except ValidationError as err:
-        problems = "; ".join(_text_problem(e) for e in err.errors())
+        problems = describe_errors(err.errors(), unnamed="text", describe=_misspelt_key)
         raise ValueError(f"invalid text options: {problems}") from None
 
 
-def _text_problem(error: Any) -> str:
-    """One pydantic error as "key: message", with the key meant for a misspelt one."""
-    where = ".".join(map(str, error["loc"])) or "text"
+def _misspelt_key(error: Mapping[str, Any]) -> str | None:
+    """An unknown key's error, with the key meant where one is close (None: any other error)."""
     if error["type"] != "extra_forbidden":
-        return f"{where}: {error['msg']}"
+        return None
+    where = error_location(error) or "text"
     close = difflib.get_close_matches(where, list(TextOptions.model_fields), n=1)
     hint = f"did you mean {close[0]!r}?" if close else f"the keys are {', '.join(TextOptions.model_fields)}"
     return f"{where}: no such text option ({hint})"
