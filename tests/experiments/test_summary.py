@@ -621,3 +621,17 @@ def test_welch_compares_runs_at_the_folds_both_have(summarise: ModuleType, tmp_p
     assert row[5] == "+0.7" and row[6].endswith("(3)")
     # fold 0 only: 0.50, 0.52, 0.53 against 0.50, 0.51, 0.52 (p ~ 0.6), not against folds 0-1 (p < 0.05)
     assert float(row[7].strip(" |")) > 0.3
+
+
+def test_a_p_value_under_a_thousandth_is_written_in_exponent_form(
+    summarise: ModuleType, tmp_path: Path
+) -> None:
+    """Differences of +8.1, +8.6 and +8.4 points (issue 15's silver step) have a paired p of about 3e-4:
+    printed to 3 places it read 0.000, as if certain."""
+    for seed, (f1, ref) in enumerate([(0.612, 0.531), (0.607, 0.521), (0.628, 0.544)]):
+        write_run(tmp_path, "cem-rssn-full", "makeup2", seed, {"f1": f1})
+        write_run(tmp_path, "rssn-cem-backbone", "makeup2", seed, {"f1": ref})
+    lines = summarise.summary_lines([str(tmp_path)], reference="rssn-cem-backbone")
+    (row,) = [line.split(" | ") for line in lines if " | cem-rssn-full | " in line and " | f1 | " in line]
+    paired = float(row[6].split()[0])
+    assert row[5] == "+8.4" and row[6].endswith("(3)") and "e-04" in row[6] and 1e-4 < paired < 1e-3

@@ -45,6 +45,7 @@ from scipy import stats
 from mhch.catalog import get_spec
 from mhch.experiments.paper_numbers import TABLE1, TABLE3, model_label
 from mhch.experiments.records import is_cem
+from mhch.experiments.stats import format_p
 from mhch.training.identity import digest, setting_fields
 from mhch.training.word_vectors import model_embedding_dim
 
@@ -275,8 +276,9 @@ def tested_metrics(names: list[str] | None) -> tuple[str, ...]:
 
 
 def _p(value: float) -> str:
-    """A p-value to 3 places, "n/a" where the test is undefined (fewer than 2 runs, zero variance)."""
-    return "n/a" if value != value else f"{value:.3f}"
+    """A p-value as the report writes it (3 places, or 2.90e-04 below 0.001 rather than 0.000), "n/a"
+    where the test is undefined (fewer than 2 runs, zero variance)."""
+    return "n/a" if value != value else format_p(value)
 
 
 def _paired(
