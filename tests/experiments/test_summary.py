@@ -635,3 +635,14 @@ def test_a_p_value_under_a_thousandth_is_written_in_exponent_form(
     (row,) = [line.split(" | ") for line in lines if " | cem-rssn-full | " in line and " | f1 | " in line]
     paired = float(row[6].split()[0])
     assert row[5] == "+8.4" and row[6].endswith("(3)") and "e-04" in row[6] and 1e-4 < paired < 1e-3
+
+
+def test_a_fold_without_runs_is_refused_with_the_folds_there_are(tmp_path: Path) -> None:
+    for fold in (0, 2):
+        write_run(tmp_path, "rssn", "makeup2", 0, {"f1": 0.5}, fold=fold)
+    result = CliRunner().invoke(app, ["summarise", str(tmp_path), "--folds", "7"])
+    assert result.exit_code == 2, result.output
+    assert "no complete run at fold 7; the complete runs here are at fold 0, 2" in " ".join(
+        result.output.split()
+    )
+    assert "Traceback" not in result.output

@@ -169,13 +169,15 @@ def load(
     incomplete: list[Path] | None = None,
     fields: dict[Key, dict] | None = None,
     configs: dict[Key, dict] | None = None,
+    folds_present: set[int] | None = None,
 ) -> dict[Key, dict[tuple[int, int], dict]]:
     """The complete runs under each OUT/runs/ (or OUT/ itself where it has no runs/, or OUT where it
     is one run), of ``folds`` only if given, grouped by setting: every config field that changes a
     result (:func:`mhch.training.identity.setting_fields`), so runs of two settings never pool.
     Run directories without metrics.json are appended to ``incomplete``; ``fields``, where given,
     receives each group's setting fields, and ``configs`` one of its runs' config.json (resolved, so
-    a field at its default has its value there)."""
+    a field at its default has its value there). ``folds_present`` receives the folds of every
+    complete run, those left out by ``folds`` too (to say which there are)."""
     # label key -> full setting (canonical JSON) -> (its fields, (fold, seed) -> (run dir, metrics))
     raw: dict[Key, dict[str, tuple[dict, dict[tuple[int, int], tuple[Path, dict]]]]] = defaultdict(dict)
     # (label key, full setting) -> a run's config: two models' settings can spell the same fields
@@ -187,6 +189,8 @@ def load(
                     incomplete.append(run)
                 continue
             config = _read(run / "config.json", "run config", ("model", "data", "fold", "seed"))
+            if folds_present is not None:
+                folds_present.add(config["fold"])
             if folds is not None and config["fold"] not in folds:
                 continue
             needs = (*METRICS, *metrics_needed, "selected_epoch")
@@ -798,9 +802,18 @@ def summary_lines(
     needs = () if paper is None else (table_of[paper].macro_f1_key,)
     fields: dict[Key, dict] = {}
     configs: dict[Key, dict] = {}
-    groups = load(outs, folds, metrics_needed=needs, incomplete=incomplete, fields=fields, configs=configs)
+    present_folds: set[int] = set()
+    groups = load(
+        outs, folds, metrics_needed=needs, incomplete=incomplete, fields=fields, configs=configs,
+        folds_present=present_folds,
+    )  # fmt: skip
     if not groups:
-        where = ", ".join(outs) + (" (those folds)" if folds is not None else "")
+        where = ", ".join(outs)
+        if folds is not None and present_folds:
+            raise SummaryError(
+                f"{where}: no complete run at fold {', '.join(map(str, sorted(folds)))}; the complete runs "
+                f"here are at fold {', '.join(map(str, sorted(present_folds)))}"
+            )
         raise SummaryError(f"{where}: no complete run (a run directory with metrics.json)")
     present = sorted({d.split("+", 1)[0] for d, _v, _m, _p in groups})
     if paper is not None:
