@@ -164,7 +164,7 @@ def test_against_tests_each_setting_against_its_twin_with_that_value(tmp_path: P
     none = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch_size=64"])
     assert none.exit_code == 0 and "no setting here has a twin with batch_size=64" in none.output
     typo = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch=16"])
-    assert typo.exit_code != 0 and "no run here has a config field 'batch'" in typo.output
+    assert typo.exit_code != 0 and "no run here has a config field or model parameter 'batch'" in typo.output
     bare = CliRunner().invoke(app, ["summarise", str(tmp_path), "--against", "batch_size"])
     assert bare.exit_code != 0 and "give FIELD=VALUE" in bare.output
 
@@ -646,3 +646,25 @@ def test_a_fold_without_runs_is_refused_with_the_folds_there_are(tmp_path: Path)
         result.output.split()
     )
     assert "Traceback" not in result.output
+
+
+def test_against_a_model_parameter_pairs_each_mode_with_the_models_default(tmp_path: Path) -> None:
+    """--against mode=faithful: a causal run against the same model at its default mode, which its
+    config.json leaves unset (model_params {}); the default is read from the model's config class."""
+    for seed in (0, 1, 2):
+        write_run(tmp_path, "han", "makeup2", seed, {"f1": 0.50 + seed / 100})  # mode unset: faithful
+        write_run(tmp_path, "han", "makeup2", seed, {"f1": 0.46 + seed / 50}, params={"mode": "causal"})
+        write_run(tmp_path, "logreg", "makeup2", seed, {"f1": 0.4})  # no mode parameter: no twin
+    result = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--against", "mode=faithful", "--metrics", "f1"]
+    )
+    assert result.exit_code == 0, result.output
+    rows = [line.split(" | ") for line in result.output.splitlines() if " | f1 | " in line]
+    assert len(rows) == 1 and rows[0][2] == "han" and 'mode="causal"' in rows[0][3]
+    assert rows[0][5] == "-3.0" and rows[0][6].endswith("(3)")  # 46, 48, 50 against 50, 51, 52
+    assert 'mean diff vs the same setting with mode="faithful"' in result.output
+    causal = CliRunner().invoke(
+        app, ["summarise", str(tmp_path), "--against", "mode=causal", "--metrics", "f1"]
+    )
+    rows = [line.split(" | ") for line in causal.output.splitlines() if " | f1 | " in line]
+    assert len(rows) == 1 and "mode" not in rows[0][3] and rows[0][5] == "+3.0"  # the default against causal

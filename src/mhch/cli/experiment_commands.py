@@ -208,8 +208,8 @@ def summarise(
         None,
         "--against",
         metavar="FIELD=VALUE",
-        help="Test every setting against its twin with this config value, e.g. batch_size=32 "
-        "(paired t-tests).",
+        help="Test every setting against its twin with this config value or model parameter, e.g. "
+        "batch_size=32 or mode=faithful (paired t-tests).",
     ),
     reference_with: str | None = typer.Option(
         None,

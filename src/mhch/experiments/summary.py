@@ -658,6 +658,24 @@ def parse_against(spec: str, option: str = "--against") -> tuple[str, Any]:
         return name, raw.strip()
 
 
+_ABSENT = object()  # a field a run has neither in its config nor among its model's parameters
+
+
+def _field_value(config: dict, field: str, in_config: bool) -> Any:
+    """``field`` of a run: a config field where any run has one of that name, else a model
+    parameter at its resolved value (a run at the default, ``mode`` unset, has "faithful")."""
+    if in_config:
+        return config.get(field, _ABSENT)
+    params = dict(config.get("model_params") or {})
+    if field in params:
+        return params[field]
+    try:
+        defaults = get_spec(config["model"]).config_cls.model_validate(params).model_dump(mode="json")
+    except (KeyError, ValueError):  # a model this version no longer registers, or params it refuses
+        return _ABSENT
+    return defaults.get(field, _ABSENT)
+
+
 def field_tests(
     groups: dict[Key, dict[tuple[int, int], dict]],
     field: str,
@@ -668,31 +686,33 @@ def field_tests(
 ) -> list[str]:
     """Every setting whose ``field`` is not ``value`` against its twin that has it: the same
     model, data and vectors, and every other setting field equal (a batch-5 control against its
-    batch-32 grid). A setting without a twin is left out; one whose twin or itself has too few
-    runs gets a note."""
-    if not any(field in config for config in configs.values()):
-        in_params = any(field in (config.get("model_params") or {}) for config in configs.values())
-        hint = (
-            f": {field} is a model parameter, and --against takes the run config's own fields "
-            "(batch_size, lr, epochs, word_vectors, ...); a model parameter's values are the rows' params"
-            if in_params
-            else ""
+    batch-32 grid; with a model parameter, ``mode=faithful``, each causal run against the same
+    model at its faithful default). A setting without a twin is left out; one whose twin or
+    itself has too few runs gets a note."""
+    in_config = any(field in config for config in configs.values())
+    values = {k: _field_value(config, field, in_config) for k, config in configs.items()}
+    if all(v is _ABSENT for v in values.values()):
+        raise SummaryError(
+            f"--against: no run here has a config field or model parameter {field!r} (config fields: "
+            "batch_size, lr, epochs, word_vectors, ...; model parameters: mode, ...)"
         )
-        raise SummaryError(f"--against: no run here has a config field {field!r}{hint}")
     against = f"the same setting with {field}={json.dumps(value)}"
     lines = _test_header(against)
     notes: dict[str, None] = {}
 
     def rest(k: Key) -> dict:
-        return {f: v for f, v in fields.get(k, {}).items() if f != field}
+        setting = {f: v for f, v in fields.get(k, {}).items() if f != field}
+        if not in_config and "model_params" in setting:
+            params = {f: v for f, v in setting.pop("model_params").items() if f != field}
+            if params:  # a setting at every default names no model_params at all
+                setting["model_params"] = params
+        return setting
 
     for key, runs in sorted(groups.items()):
-        if configs.get(key, {}).get(field) == value:
+        if values.get(key, _ABSENT) == value:
             continue
         twins = [
-            k
-            for k in groups
-            if k[:3] == key[:3] and configs.get(k, {}).get(field) == value and rest(k) == rest(key)
+            k for k in groups if k[:3] == key[:3] and values.get(k, _ABSENT) == value and rest(k) == rest(key)
         ]
         if len(twins) != 1:
             continue
