@@ -193,7 +193,11 @@ def test_records_resume_a_grid_on_a_fresh_output_directory(tmp_path: Path) -> No
 
 @pytest.mark.parametrize(
     ("content", "why"),
-    [('{"f1": 0.4', "not valid JSON"), ('{"f1": 0.4}', "no selected_epoch"), ("[1, 2]", "holds a list")],
+    [
+        ('{"f1": 0.4', "not valid JSON"),
+        ('{"f1": 0.4}', "no selected_epoch"),
+        ("[1, 2]", "holds [1, 2], not an object"),
+    ],
 )
 def test_a_damaged_metrics_file_is_named_not_counted_as_in_flight(
     tmp_path: Path, content: str, why: str

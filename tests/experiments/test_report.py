@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -390,7 +391,11 @@ def test_a_report_written_elsewhere_leaves_the_records_folder_untouched(
     assert sorted(p.relative_to(grid_out) for p in grid_out.rglob("*")) == before
     assert result.path == dest / "report.md" and all(p.parent == dest for p in result.figures)
     text = result.path.read_text(encoding="utf-8")
-    assert f"under `{grid_out / 'runs'}/`" in text and f"`mhch report {grid_out} --out DIR`" in text
+    source = Path(os.path.relpath(grid_out.resolve(), dest.resolve()))  # from the report's folder
+    assert f"under `{source / 'runs'}/`" in text and f"`mhch report {source} --out DIR`" in text
+    assert (dest / source / "runs").resolve() == (grid_out / "runs").resolve()
+    same = build_report(grid_out, grid_out / "runs" / "..")  # OUT itself, spelt otherwise
+    assert "under `runs/`" in same.path.read_text(encoding="utf-8")
     for path in result.figures:
         assert f"]({path.name})" in text  # the links resolve beside report.md
     with pytest.raises(ReportError, match="would read as a run directory"):

@@ -86,6 +86,16 @@ def test_health_model_and_openapi(service: tuple[httpx.Client, HandoffPredictor]
         ({"role": "customer", "token_ids": "abc"}, 422, "token_ids: Input should be a valid list"),
         ({"role": "customer"}, 422, "give 'text' or 'token_ids'"),
         ({"role": "customer", "text": "hi", "colour": "red"}, 422, "colour: Extra inputs are not permitted"),
+        (
+            {"role": "customer", "text": "hi", "body": "x"},
+            422,
+            "invalid request: body: Extra inputs are not permitted",
+        ),
+        (
+            {"role": "customer", "text": "hi", "path": "x"},
+            422,
+            "invalid request: path: Extra inputs are not permitted",
+        ),
         ({"role": "customer", "token_ids": [3]}, 422, "trained on raw text"),
         ({"role": "customer", "text": "x" * 51}, 413, "text has 51 characters; the limit is 50"),
     ],
@@ -98,6 +108,7 @@ def test_bad_utterances_get_clear_4xx(
     r = _post(client, "bad-1", body)
     assert r.status_code == status
     assert message in r.json()["detail"]
+    assert "Content-Type" not in r.json()["detail"]  # a JSON object was sent: no hint about the header
     assert predictor.conversation_count() == before  # nothing was created
 
 

@@ -272,3 +272,17 @@ def test_a_dialogue_file_named_another_way_is_the_same_run_when_it_holds_the_sam
         train_run(_token_config(copy, epochs=2), run_dir, progress=False)
     with pytest.raises(RunConfigMismatch, match="different config"):  # another setting still is
         train_run(_token_config(copy, epochs=3), run_dir, progress=False)
+
+
+def test_an_invalid_run_config_is_one_line_in_the_validators_words(tmp_path: Path) -> None:
+    from mhch.training.rundir import read_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(
+        json.dumps({"model": "rssn", "data": "synth", "epochs": 0}), encoding="utf-8"
+    )
+    with pytest.raises(RunDirError) as caught:
+        read_config(run)
+    message = str(caught.value)
+    assert message == f"{run / 'config.json'}: invalid run config: epochs must be >= 1, got 0", message

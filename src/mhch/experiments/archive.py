@@ -64,17 +64,21 @@ def _records(run_dir: Path) -> dict[str, bytes]:
     return {name: (run_dir / name).read_bytes() for name in RECORD_FILES if (run_dir / name).is_file()}
 
 
-def _metrics_problem(path: Path) -> str:
+def _metrics_problem(path: Path) -> str | None:
+    """What is wrong with a metrics.json that :func:`is_complete` refused; None where it reads as
+    a finished run's now (a training that finished between the two reads)."""
     try:
         metrics = json.loads(path.read_text(encoding="utf-8"))
     except OSError as err:
         return f"{METRICS} cannot be read ({err.strerror or err})"
     except ValueError as err:
         return f"{METRICS} is not valid JSON ({err})"
+    if not isinstance(metrics, dict):
+        return f"{METRICS} holds {json.dumps(metrics)[:40]}, not an object of metrics"
     return (
-        f"{METRICS} has no selected_epoch, so it is not a finished run's metrics"
-        if isinstance(metrics, dict)
-        else f"{METRICS} holds a {type(metrics).__name__}, not an object of metrics"
+        None
+        if "selected_epoch" in metrics
+        else f"{METRICS} has no selected_epoch: not a finished run's metrics"
     )
 
 
@@ -112,9 +116,10 @@ def plan_copy(src: Path, dest: Path, *, names: Collection[str] | None = None) ->
             continue
         seen.add(run_dir.name)
         if not is_complete(run_dir):
-            if (run_dir / METRICS).exists():  # training writes it last and atomically: not a killed run
-                plan.damaged.append(f"{run_dir.name}: {_metrics_problem(run_dir / METRICS)}")
-            else:
+            problem = _metrics_problem(run_dir / METRICS) if (run_dir / METRICS).exists() else None
+            if problem is not None:  # training writes it last and atomically: not a killed run
+                plan.damaged.append(f"{run_dir.name}: {problem}")
+            else:  # in flight (or finished just now: the next copy takes it)
                 plan.incomplete.append(run_dir.name)
             continue
         missing = [name for name in REQUIRED_FILES if not (run_dir / name).is_file()]

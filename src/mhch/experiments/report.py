@@ -126,7 +126,9 @@ def build_report(out_dir: Path, dest: Path | None = None) -> ReportResult:
     groups = main_groups(loaded.records)
     written: list[Path] = []
     lines = [
-        *_header(loaded, groups, None if dest == out_dir else out_dir),
+        *_header(
+            loaded, groups, None if dest.resolve() == out_dir.resolve() else _source_from(dest, out_dir)
+        ),
         *_accuracy_section(TABLE1, groups),
         *_accuracy_section(TABLE3, groups),
         *_variant_tests(groups),
@@ -150,6 +152,11 @@ def build_report(out_dir: Path, dest: Path | None = None) -> ReportResult:
 
 # ---------------------------------------------------------------------------------------------
 # Sections: each returns its lines, ending with a blank one
+
+
+def _source_from(dest: Path, out_dir: Path) -> Path:
+    """The folder read, as a path that still leads there from the report's own folder."""
+    return Path(os.path.relpath(out_dir.resolve(), dest.resolve()))
 
 
 def _header(loaded: LoadedRuns, groups: Sequence[Group], source: Path | None) -> list[str]:

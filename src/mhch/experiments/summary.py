@@ -793,8 +793,8 @@ def paper_table(groups: dict[Key, dict[tuple[int, int], dict]], number: int, dat
         lines += [
             "",
             f"F1 ranks over the {len(per_model)} models with a paper number (one setting each): "
-            f"Spearman rho = {rho.statistic:.2f} (p = {rho.pvalue:.3f}), "
-            f"Kendall tau = {tau.statistic:.2f} (p = {tau.pvalue:.3f}).",
+            f"Spearman rho = {rho.statistic:.2f} (p = {format_p(rho.pvalue)}), "
+            f"Kendall tau = {tau.statistic:.2f} (p = {format_p(tau.pvalue)}).",
         ]
     return lines
 

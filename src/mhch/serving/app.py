@@ -262,7 +262,7 @@ def _validation_message(err: RequestValidationError) -> str:
             reason = (e.get("ctx") or {}).get("error")
             parts.append(f"body: not valid JSON{at}" + (f" ({reason})" if reason else ""))
             continue
-        loc = error_location(e, skip=("body", "path"))
+        loc = error_location({"loc": where[1:] if where and where[0] in ("body", "path") else where})
         message = f"{loc or 'body'}: {error_message(e)}"
         if not loc and isinstance(e.get("input"), str | bytes):  # a JSON body sent as form or text
             message += " (send the JSON with the header Content-Type: application/json)"

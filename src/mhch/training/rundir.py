@@ -47,6 +47,7 @@ from mhch.data.batching import Truncation
 from mhch.models.base import MHCHModel
 from mhch.training.checkpoint import load_weights, read_json
 from mhch.training.config import RunConfig
+from mhch.validation import describe_errors
 
 __all__ = [
     "BEST_WEIGHTS",
@@ -234,7 +235,7 @@ def read_config(run_dir: Path) -> RunConfig:
     try:
         return RunConfig.model_validate(raw)
     except ValidationError as err:
-        raise RunDirError(f"{path}: invalid run config: {err}") from None
+        raise RunDirError(f"{path}: invalid run config: {describe_errors(err.errors())}") from None
 
 
 def read_threshold(run_dir: Path, default: float) -> float:
@@ -351,7 +352,10 @@ def _check_weights_fit(checked: CheckedRun, path: Path) -> None:
             model, _ = build_model(config.model, config.model_params, checked.data_info)
     except KeyError as err:  # unknown model name from the registry
         raise RunDirError(f"{checked.run_dir / CONFIG}: {err.args[0]}") from None
-    except (ValueError, TypeError, RuntimeError, ValidationError) as err:
+    except ValidationError as err:
+        problems = describe_errors(err.errors(), unnamed="params")
+        raise RunDirError(f"{checked.run_dir}: cannot build model {config.model!r}: {problems}") from None
+    except (ValueError, TypeError, RuntimeError) as err:
         raise RunDirError(f"{checked.run_dir}: cannot build model {config.model!r}: {err}") from None
     expected = {name: list(t.shape) for name, t in model.state_dict().items()}
     missing = sorted(set(expected) - set(found))
