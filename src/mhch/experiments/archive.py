@@ -17,7 +17,6 @@ lock, so no stale weights sit beside the copied metrics. Every file is written a
 
 from __future__ import annotations
 
-import json
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ from mhch.training.rundir import (
     WORD_VECTORS,
     WORD_VECTORS_RECORD,
     is_complete,
+    metrics_problem,
     run_lock,
 )
 
@@ -62,24 +62,6 @@ class CopyPlan:
 
 def _records(run_dir: Path) -> dict[str, bytes]:
     return {name: (run_dir / name).read_bytes() for name in RECORD_FILES if (run_dir / name).is_file()}
-
-
-def _metrics_problem(path: Path) -> str | None:
-    """What is wrong with a metrics.json that :func:`is_complete` refused; None where it reads as
-    a finished run's now (a training that finished between the two reads)."""
-    try:
-        metrics = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        return f"{METRICS} cannot be read ({err.strerror or err})"
-    except ValueError as err:
-        return f"{METRICS} is not valid JSON ({err})"
-    if not isinstance(metrics, dict):
-        return f"{METRICS} holds {json.dumps(metrics)[:40]}, not an object of metrics"
-    return (
-        None
-        if "selected_epoch" in metrics
-        else f"{METRICS} has no selected_epoch: not a finished run's metrics"
-    )
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -115,11 +97,11 @@ def plan_copy(src: Path, dest: Path, *, names: Collection[str] | None = None) ->
         if names is not None and run_dir.name not in names:
             continue
         seen.add(run_dir.name)
-        if not is_complete(run_dir):
-            problem = _metrics_problem(run_dir / METRICS) if (run_dir / METRICS).exists() else None
-            if problem is not None:  # training writes it last and atomically: not a killed run
+        problem = metrics_problem(run_dir)  # one read: is_complete is this returning None
+        if problem is not None:
+            if (run_dir / METRICS).exists():  # training writes it last and atomically: not a killed run
                 plan.damaged.append(f"{run_dir.name}: {problem}")
-            else:  # in flight (or finished just now: the next copy takes it)
+            else:  # in flight
                 plan.incomplete.append(run_dir.name)
             continue
         missing = [name for name in REQUIRED_FILES if not (run_dir / name).is_file()]

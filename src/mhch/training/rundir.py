@@ -69,6 +69,7 @@ __all__ = [
     "code_version",
     "environment",
     "is_complete",
+    "metrics_problem",
     "load_run",
     "read_metrics",
     "run_lock",
@@ -208,14 +209,28 @@ def code_version() -> str:
     return f"{sha}-dirty-{hashlib.sha256(diff.encode()).hexdigest()[:12]}"
 
 
-def is_complete(run_dir: Path) -> bool:
-    """True when ``metrics.json`` exists and holds a finished run's metrics."""
+def metrics_problem(run_dir: Path) -> str | None:
+    """Why ``metrics.json`` does not hold a finished run's metrics (missing, unreadable, not JSON,
+    not an object, no selected_epoch); None where it does."""
     path = Path(run_dir) / METRICS
     try:
         metrics = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(metrics, dict) and "selected_epoch" in metrics
+    except OSError as err:
+        return f"{METRICS} cannot be read ({err.strerror or err})"
+    except ValueError as err:
+        return f"{METRICS} is not valid JSON ({err})"
+    if not isinstance(metrics, dict):
+        return f"{METRICS} holds {json.dumps(metrics)[:40]}, not an object of metrics"
+    return (
+        None
+        if "selected_epoch" in metrics
+        else f"{METRICS} has no selected_epoch: not a finished run's metrics"
+    )
+
+
+def is_complete(run_dir: Path) -> bool:
+    """True when ``metrics.json`` exists and holds a finished run's metrics."""
+    return metrics_problem(run_dir) is None
 
 
 # metrics.json keys whose null says something (not degenerate), unlike a metric's null (undefined)
